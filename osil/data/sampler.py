@@ -1,0 +1,94 @@
+"""The paired sampler of section 3.3, shared by every task family.
+
+Each minibatch samples ``batch_tasks`` tasks with replacement; for each task it takes one
+demonstration to condition on and ``pairs_per_demo`` observation-action pairs from *another*
+demonstration of the same task. The family's model code turns the conditioning demonstrations
+into tensors (padding and masking as it needs).
+
+Interface between the data side and the method side:
+
+* ``batch.cond``: list of ``B`` :class:`~osil.data.hdf5.Demo` (the conditioning demonstrations);
+* ``batch.obs[key]``: ``(B * K, ...)`` observations, ``batch.actions``: ``(B * K, A)``;
+* ``batch.demo_index``: ``(B * K,)`` which conditioning demonstration each pair belongs to;
+* ``batch.extras[key]``: ``(B * K, ...)`` per-step extras of the pairs (e.g. discretised actions).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from osil.data.hdf5 import Demo
+
+
+@dataclass
+class PairedBatch:
+    tasks: list[str]
+    cond: list[Demo]
+    obs: dict[str, np.ndarray]
+    actions: np.ndarray
+    demo_index: np.ndarray
+    extras: dict[str, np.ndarray]
+
+
+class PairedSampler:
+    """Samples (demonstration of task t, observation-action pairs of another demo of t).
+
+    Args:
+        demos: ``{task: [Demo, ...]}``, at least two demonstrations per task.
+        batch_tasks: conditioning demonstrations per batch (tasks drawn with replacement).
+        pairs_per_demo: observation-action pairs per conditioning demonstration.
+        rng: the generator every random choice is drawn from.
+        step_extras: names of per-step extras (``(T, ...)`` arrays) to gather with the pairs.
+    """
+
+    def __init__(
+        self,
+        demos: Mapping[str, Sequence[Demo]],
+        batch_tasks: int,
+        pairs_per_demo: int,
+        rng: np.random.Generator,
+        step_extras: Sequence[str] = (),
+    ):
+        short = [t for t, d in demos.items() if len(d) < 2]
+        if short:
+            raise ValueError(
+                f"tasks {short[:5]} have fewer than 2 demonstrations; the paired sampler needs "
+                "two per task (one to condition on, another to imitate): collect more"
+            )
+        if not demos:
+            raise ValueError("no demonstrations to sample from")
+        self.demos = demos
+        self.tasks = sorted(demos)
+        self.batch_tasks = batch_tasks
+        self.pairs_per_demo = pairs_per_demo
+        self.rng = rng
+        self.step_extras = tuple(step_extras)
+
+    def sample(self) -> PairedBatch:
+        B, K = self.batch_tasks, self.pairs_per_demo
+        task_ids = self.rng.integers(len(self.tasks), size=B)
+        tasks, cond, pairs = [], [], []
+        for t in task_ids:
+            task = self.tasks[t]
+            n = len(self.demos[task])
+            i = int(self.rng.integers(n))
+            j = int(self.rng.integers(n - 1))
+            j += j >= i  # another demonstration of the same task
+            other = self.demos[task][j]
+            steps = self.rng.integers(other.num_steps, size=K)
+            tasks.append(task)
+            cond.append(self.demos[task][i])
+            pairs.append((other, steps))
+        obs = {
+            key: np.concatenate([d.obs[key][s] for d, s in pairs])
+            for key in pairs[0][0].obs
+        }
+        actions = np.concatenate([d.actions[s] for d, s in pairs])
+        extras = {
+            key: np.concatenate([d.extras[key][s] for d, s in pairs]) for key in self.step_extras
+        }
+        demo_index = np.repeat(np.arange(B), K)
+        return PairedBatch(tasks, cond, obs, actions, demo_index, extras)

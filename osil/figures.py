@@ -1,0 +1,115 @@
+"""The one helper that writes figures (PNG + PDF) and tables (CSV + Markdown), with a manifest.
+
+Every artefact in ``figures/`` is written through :class:`Outputs`, and ``figures/manifest.json``
+records for each one the notebook, scale, seeds, commit and date that produced it, plus the
+config. Runs at ``ci`` scale write into a scratch folder (``scratch/figures-ci`` or
+``$OSIL_FIGURES_DIR``) and never touch ``figures/``.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import subprocess
+from pathlib import Path
+from typing import Any
+
+from osil.io import atomic_write_bytes, atomic_write_text, repo_root
+
+MANIFEST = "manifest.json"
+
+
+def figures_dir(scale: str) -> Path:
+    """Where a run at ``scale`` writes: ``figures/`` unless ``ci`` (or overridden by env)."""
+    override = os.environ.get("OSIL_FIGURES_DIR")
+    if override:
+        return Path(override)
+    if scale == "ci":
+        return repo_root() / "scratch" / "figures-ci"
+    return repo_root() / "figures"
+
+
+def git_commit() -> str:
+    """The current commit (with ``-dirty`` if the tree has uncommitted changes), or 'unknown'."""
+    try:
+        root = repo_root()
+        sha = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "status", "--porcelain", "--untracked-files=no"],
+            cwd=root, capture_output=True, text=True, check=True,
+        ).stdout.strip()
+        return sha + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+class Outputs:
+    """Writes a notebook's figures and tables and records them in the manifest.
+
+    Args:
+        notebook: the notebook's file name, e.g. ``"02_particle.ipynb"``.
+        scale: the scale preset the run used.
+        seeds: the seeds that determine the run (a dict, e.g. ``{"seed": 0}``).
+        config: the run's config (a dict), recorded with each entry.
+        directory: where to write; defaults to :func:`figures_dir`.
+    """
+
+    def __init__(
+        self,
+        notebook: str,
+        scale: str,
+        seeds: dict[str, Any],
+        config: dict[str, Any] | None = None,
+        directory: str | Path | None = None,
+    ):
+        self.notebook = notebook
+        self.scale = scale
+        self.seeds = dict(seeds)
+        self.config = config or {}
+        self.directory = Path(directory) if directory is not None else figures_dir(scale)
+        self.directory.mkdir(parents=True, exist_ok=True)
+        self.commit = git_commit()
+
+    def _record(self, name: str, files: list[str], kind: str, caption: str) -> None:
+        path = self.directory / MANIFEST
+        manifest = json.loads(path.read_text()) if path.exists() else {}
+        manifest[name] = {
+            "kind": kind,
+            "files": files,
+            "caption": caption,
+            "notebook": self.notebook,
+            "scale": self.scale,
+            "seeds": self.seeds,
+            "commit": self.commit,
+            "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+            "config": self.config,
+        }
+        text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
+        atomic_write_text(path, text)
+
+    def save_figure(self, fig, name: str, caption: str = "") -> list[Path]:
+        """Save a matplotlib figure as ``<name>.png`` and ``<name>.pdf``."""
+        import io
+
+        paths = []
+        for ext in ("png", "pdf"):
+            buf = io.BytesIO()
+            fig.savefig(buf, format=ext, dpi=150, bbox_inches="tight")
+            path = self.directory / f"{name}.{ext}"
+            atomic_write_bytes(path, buf.getvalue())
+            paths.append(path)
+        self._record(name, [p.name for p in paths], "figure", caption)
+        return paths
+
+    def save_table(self, df, name: str, caption: str = "", float_format: str = "%.1f"):
+        """Save a pandas DataFrame as ``<name>.csv`` and ``<name>.md``."""
+        csv_path = self.directory / f"{name}.csv"
+        md_path = self.directory / f"{name}.md"
+        atomic_write_text(csv_path, df.to_csv())
+        md = (f"{caption}\n\n" if caption else "") + df.to_markdown(floatfmt=float_format[1:])
+        atomic_write_text(md_path, md + "\n")
+        self._record(name, [csv_path.name, md_path.name], "table", caption)
+        return [csv_path, md_path]

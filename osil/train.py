@@ -1,0 +1,194 @@
+"""A small trainer for behavioural cloning (minGPT-style), shared by every task family.
+
+* Adamax with learning rate 1e-3 (the paper's optimiser in every experiment).
+* ``batch_fn(rng) -> batch`` and ``loss_fn(model, batch) -> scalar tensor`` are the family's;
+  the trainer owns the generator that draws batches, so a resumed run draws the same batches.
+* Training is divided into epochs of ``iterations_per_epoch``; after each epoch every callback's
+  ``on_epoch_end(trainer, row)`` may add metrics to the epoch's row (a notebook draws live
+  curves from them); ``trainer.history`` is the per-epoch DataFrame.
+* Checkpoints (model, optimiser, generator states, history, metadata) are written atomically
+  after every ``checkpoint_every`` epochs and at the end; ``fit`` resumes from one if present.
+  A checkpoint whose metadata (architecture, model config) differs is refused with
+  :class:`CheckpointError`.
+"""
+
+from __future__ import annotations
+
+import io
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from osil.io import atomic_write_bytes
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that does not belong to the model being trained or loaded."""
+
+
+class Callback:
+    """Base class; override what you need."""
+
+    def on_epoch_end(self, trainer: Trainer, row: dict[str, Any]) -> None:  # noqa: D401
+        pass
+
+    def on_fit_end(self, trainer: Trainer) -> None:
+        pass
+
+
+def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | Path, meta: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Load a checkpoint, checking that its metadata matches ``meta`` key by key."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"no checkpoint at {path}: train the policy first (run its notebook or the "
+            "training function), or point to an existing checkpoint"
+        )
+    payload = torch.load(path, map_location="cpu", weights_only=False)
+    found = payload.get("meta", {})
+    for key, want in (meta or {}).items():
+        if found.get(key) != want:
+            raise CheckpointError(
+                f"checkpoint {path} was written for {key}={found.get(key)!r}, but this model has "
+                f"{key}={want!r}. Load it with the matching architecture/config, or delete it to "
+                "train from scratch."
+            )
+    return payload
+
+
+class Trainer:
+    """Behavioural cloning loop with resumable checkpoints and epoch callbacks.
+
+    Args:
+        model: the ``torch.nn.Module`` to train.
+        batch_fn: ``batch_fn(rng)`` draws one minibatch with the trainer's generator.
+        loss_fn: ``loss_fn(model, batch)`` returns the scalar loss.
+        seed: seeds the batch generator (torch's own seed is the caller's business).
+        meta: identifies the model (architecture, config); stored in and checked against
+            checkpoints.
+        checkpoint_path: where to write checkpoints (``None``: none).
+        iterations_per_epoch: iterations per epoch (one row of ``history`` each).
+        checkpoint_every: epochs between checkpoints.
+        callbacks: :class:`Callback` objects.
+        lr: Adamax learning rate.
+        device: ``"cpu"`` or ``"cuda"``; ``None`` picks CUDA when present.
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        batch_fn: Callable[[np.random.Generator], Any],
+        loss_fn: Callable[[torch.nn.Module, Any], torch.Tensor],
+        *,
+        seed: int,
+        meta: dict[str, Any] | None = None,
+        checkpoint_path: str | Path | None = None,
+        iterations_per_epoch: int = 100,
+        checkpoint_every: int = 5,
+        callbacks: Sequence[Callback] = (),
+        lr: float = 1e-3,
+        device: str | None = None,
+    ):
+        self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+        self.model = model.to(self.device)
+        self.batch_fn = batch_fn
+        self.loss_fn = loss_fn
+        self.rng = np.random.default_rng(seed)
+        self.meta = dict(meta or {})
+        self.checkpoint_path = Path(checkpoint_path) if checkpoint_path else None
+        self.iterations_per_epoch = iterations_per_epoch
+        self.checkpoint_every = checkpoint_every
+        self.callbacks = list(callbacks)
+        self.optimizer = torch.optim.Adamax(self.model.parameters(), lr=lr)
+        self.iteration = 0
+        self.rows: list[dict[str, Any]] = []
+        self.train_seconds = 0.0
+        if self.checkpoint_path is not None and self.checkpoint_path.exists():
+            self._restore(load_checkpoint(self.checkpoint_path, self.meta))
+
+    @property
+    def history(self) -> pd.DataFrame:
+        return pd.DataFrame(self.rows)
+
+    @property
+    def epoch(self) -> int:
+        return self.iteration // self.iterations_per_epoch
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "meta": self.meta,
+            "model": self.model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "iteration": self.iteration,
+            "rows": self.rows,
+            "train_seconds": self.train_seconds,
+        }
+
+    def _restore(self, payload: dict[str, Any]) -> None:
+        self.model.load_state_dict(payload["model"])
+        self.optimizer.load_state_dict(payload["optimizer"])
+        self.rng.bit_generator.state = payload["rng"]
+        torch.set_rng_state(payload["torch_rng"])
+        self.iteration = payload["iteration"]
+        self.rows = list(payload["rows"])
+        self.train_seconds = payload.get("train_seconds", 0.0)
+
+    def save(self) -> None:
+        if self.checkpoint_path is not None:
+            save_checkpoint(self.checkpoint_path, self.state())
+
+    def step(self) -> float:
+        """One optimisation step on a fresh batch; returns the loss."""
+        self.model.train()
+        batch = self.batch_fn(self.rng)
+        loss = self.loss_fn(self.model, batch)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        self.optimizer.step()
+        self.iteration += 1
+        return float(loss.detach())
+
+    def fit(self, iterations: int, progress: bool = True, desc: str = "train") -> pd.DataFrame:
+        """Train until ``iterations`` in total (resumed runs continue where they stopped)."""
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=iterations, initial=min(self.iteration, iterations), desc=desc,
+                   disable=not progress, leave=False)
+        losses: list[float] = []
+        tic = time.perf_counter()
+        while self.iteration < iterations:
+            losses.append(self.step())
+            bar.update(1)
+            if self.iteration % self.iterations_per_epoch == 0 or self.iteration == iterations:
+                self.train_seconds += time.perf_counter() - tic
+                row = {
+                    "epoch": self.epoch,
+                    "iteration": self.iteration,
+                    "loss": float(np.mean(losses)),
+                    "train_seconds": self.train_seconds,
+                }
+                losses = []
+                for cb in self.callbacks:
+                    cb.on_epoch_end(self, row)
+                self.rows.append(row)
+                bar.set_postfix(loss=f"{row['loss']:.4f}")
+                if self.epoch % self.checkpoint_every == 0 or self.iteration == iterations:
+                    self.save()
+                tic = time.perf_counter()
+        bar.close()
+        for cb in self.callbacks:
+            cb.on_fit_end(self)
+        return self.history
