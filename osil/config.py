@@ -76,8 +76,9 @@ class ParticleConfig:
     """Width of the two hidden layers of the action MLP."""
     learning_rate: float = 1e-3
     """Adamax learning rate (the paper: 0.001 in every experiment)."""
-    threads: int = 2
-    """torch intra-op threads."""
+    threads: int = 1
+    """torch intra-op threads. One is fastest for these small models: measured on 2 busy cores,
+    the plain LSTM trained at 15.6 it/s with 1 thread and 1.1 it/s with 2 (oversubscription)."""
     seed: int = 0
     """Master seed: data, initialisation, minibatches and evaluation derive from it."""
 

@@ -43,7 +43,7 @@ class SchemaError(ValueError):
     """A demonstration file from another schema version, or not a demonstration file at all."""
 
 
-@dataclass
+@dataclass(eq=False)  # identity comparison: arrays have no single truth value
 class Demo:
     """One demonstration: ``obs[key]`` is ``(T + 1, ...)``, ``actions`` is ``(T, A)``."""
 

@@ -214,6 +214,8 @@ class ParticleReaching(dm_env.Environment):
         return specs.BoundedArray((2,), np.float32, -1.0, 1.0, "force")
 
 
-def load(num_landmarks: int, target: int | None = None, seed: int = 0, **kwargs) -> ParticleReaching:
+def load(
+    num_landmarks: int, target: int | None = None, seed: int = 0, **kwargs
+) -> ParticleReaching:
     """The particle reaching environment with ``num_landmarks`` landmarks."""
     return ParticleReaching(num_landmarks, target=target, seed=seed, **kwargs)

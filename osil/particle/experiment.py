@@ -26,7 +26,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from osil.config import ParticleConfig, config_hash
+from osil.config import ParticleConfig, config_dict, config_hash
 from osil.data.hdf5 import Demo, DemoFile, write_demos
 from osil.data.sampler import PairedSampler
 from osil.io import cache_dir
@@ -154,8 +154,13 @@ def iterations_for(cfg: ParticleConfig, architecture: str) -> int:
     return getattr(cfg, f"iterations_{architecture}")
 
 
+# fields that do not change how one (architecture, N) policy trains: runs that differ only in
+# these share checkpoints (e.g. a notebook run on a subset of N reuses the full run's policies)
+_NOT_TRAINING = ("landmarks", "architectures", "eval_episodes", "threads")
+
+
 def checkpoint_path(cfg: ParticleConfig, architecture: str, num_landmarks: int) -> Path:
-    key = config_hash(cfg)
+    key = config_hash({k: v for k, v in config_dict(cfg).items() if k not in _NOT_TRAINING})
     return cache_dir() / FAMILY / "checkpoints" / key / f"{architecture}_n{num_landmarks:02d}.pt"
 
 

@@ -1,0 +1,85 @@
+import json
+
+import pandas as pd
+import pytest
+
+from osil import reference
+from osil.config import SCALES, config_hash, load_config
+from osil.figures import Outputs, figures_dir
+from osil.io import repo_root
+from osil.stats import Rate, wilson_interval
+
+
+def test_presets_and_overrides():
+    for scale in SCALES:
+        assert load_config("particle", scale).landmarks
+    cfg = load_config("particle", "small", eval_episodes=7, landmarks=[3, 4], seed=None)
+    assert cfg.eval_episodes == 7 and cfg.landmarks == (3, 4)
+    assert cfg.seed == load_config("particle", "small").seed
+
+
+def test_bad_scale_field_and_landmarks():
+    with pytest.raises(ValueError, match="unknown scale 'huge': choose one of ci, small, paper"):
+        load_config("particle", "huge")
+    with pytest.raises(ValueError, match="no field 'epochs'; valid fields"):
+        load_config("particle", "ci", epochs=3)
+    with pytest.raises(ValueError, match="between 2 and 10 landmarks"):
+        load_config("particle", "ci", landmarks=[2, 11])
+    with pytest.raises(ValueError, match="unknown experiment"):
+        load_config("juggling", "ci")
+
+
+def test_env_switch_shrinks_a_run(monkeypatch):
+    monkeypatch.setenv("OSIL_SCALE", "ci")
+    assert load_config("particle", "paper") == load_config("particle", "ci")
+
+
+def test_config_hash_is_stable_and_sensitive():
+    a, b = load_config("particle", "ci"), load_config("particle", "ci", seed=1)
+    assert config_hash(a) == config_hash(load_config("particle", "ci"))
+    assert config_hash(a) != config_hash(b)
+
+
+def test_wilson_interval():
+    lo, hi = wilson_interval(97, 100)
+    assert lo < 0.97 < hi and 0 <= lo and hi <= 1
+    lo2, hi2 = wilson_interval(3, 100)
+    assert (lo2, hi2) == pytest.approx((1 - hi, 1 - lo))
+    assert wilson_interval(100, 100)[1] == 1.0 and wilson_interval(0, 10)[0] == 0.0
+    assert wilson_interval(50, 1000)[1] - wilson_interval(50, 1000)[0] < hi - lo
+    assert "n=100" in str(Rate(97, 100))
+    with pytest.raises(ValueError):
+        wilson_interval(5, 4)
+
+
+def test_outputs_write_files_and_manifest(tmp_path):
+    out = Outputs("99_test.ipynb", "small", {"seed": 3}, {"x": 1}, directory=tmp_path)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1])
+    out.save_figure(fig, "fig")
+    out.save_table(pd.DataFrame({"a": [1.0]}), "tab", caption="cap")
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert names == ["fig.pdf", "fig.png", "manifest.json", "tab.csv", "tab.md"]
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["fig"]["notebook"] == "99_test.ipynb"
+    assert manifest["tab"]["seeds"] == {"seed": 3}
+    assert {"commit", "date", "scale", "config"} <= set(manifest["fig"])
+
+
+def test_ci_scale_never_writes_figures(monkeypatch):
+    monkeypatch.delenv("OSIL_FIGURES_DIR")
+    assert figures_dir("ci") != repo_root() / "figures"
+    assert figures_dir("small") == repo_root() / "figures"
+
+
+def test_reference_tables_cover_the_paper():
+    assert set(reference.TABLES) == set(range(1, 12))
+    assert list(reference.table(2).index) == list(range(2, 11))
+    assert len(reference.table(6)) == 24
+    with pytest.raises(ValueError, match="Tables 1-11"):
+        reference.table(12)

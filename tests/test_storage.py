@@ -1,0 +1,137 @@
+import h5py
+import numpy as np
+import pytest
+
+from osil.data import collect as C
+from osil.data.hdf5 import SCHEMA_VERSION, Demo, DemoFile, SchemaError, write_demos
+from osil.data.sampler import PairedSampler
+
+
+def _demo(rng, T=6, k=0):
+    return Demo(obs={"x": rng.normal(size=(T + 1, 3)).astype(np.float32),
+                     "y": rng.normal(size=(T + 1, 2, 2)).astype(np.float32)},
+                actions=rng.normal(size=(T, 2)).astype(np.float32),
+                extras={"stage_ends": np.array([2, T], np.int32)},
+                attrs={"seed": k, "success": True, "layout": "ab c"})
+
+
+def test_round_trip(tmp_path, rng):
+    demos = {"t0": [_demo(rng, k=i) for i in range(3)], "t1": [_demo(rng, T=4)]}
+    path = write_demos(tmp_path / "d.h5", demos, family="toy", env_kwargs={"n": 2},
+                       config={"a": [1, 2]}, config_hash="abc", task_attrs={"t0": {"target": 0}})
+    f = DemoFile(path, family="toy")
+    assert f.tasks == ["t0", "t1"] and f.num_demos("t0") == 3 and len(f) == 4
+    assert f.env_kwargs == {"n": 2} and f.task_attrs["t0"]["target"] == 0
+    back = f.load_all()
+    for task in demos:
+        for a, b in zip(demos[task], back[task]):
+            for key in a.obs:
+                np.testing.assert_array_equal(a.obs[key], b.obs[key])
+            np.testing.assert_array_equal(a.actions, b.actions)
+            np.testing.assert_array_equal(a.extras["stage_ends"], b.extras["stage_ends"])
+            assert b.attrs["layout"] == "ab c" and b.attrs["num_steps"] == a.num_steps
+    with h5py.File(path) as h:  # the documented layout
+        assert "obs/x" in h["data/t0/demo_2"] and h["data/t0/demo_2/actions"].shape == (6, 2)
+
+
+def test_other_schema_version_is_refused(tmp_path, rng):
+    path = write_demos(tmp_path / "d.h5", {"t": [_demo(rng)]}, family="toy", env_kwargs={})
+    with h5py.File(path, "a") as h:
+        h.attrs["schema_version"] = SCHEMA_VERSION + 1
+    with pytest.raises(SchemaError, match=r"schema version .* collect the demonstrations again"):
+        DemoFile(path)
+
+
+def test_wrong_family_and_missing_file(tmp_path, rng):
+    path = write_demos(tmp_path / "d.h5", {"t": [_demo(rng)]}, family="toy", env_kwargs={})
+    with pytest.raises(SchemaError, match="'toy' demonstrations, not 'particle'"):
+        DemoFile(path, family="particle")
+    with pytest.raises(FileNotFoundError, match="collect it first"):
+        DemoFile(tmp_path / "nope.h5")
+
+
+def test_frames_must_match_actions(rng):
+    with pytest.raises(ValueError, match="T \\+ 1 observations"):
+        Demo(obs={"x": np.zeros((3, 1))}, actions=np.zeros((3, 1)))
+
+
+def test_failed_write_keeps_the_old_file(tmp_path, rng):
+    path = write_demos(tmp_path / "d.h5", {"t": [_demo(rng)]}, family="toy", env_kwargs={})
+
+    class Boom:
+        def __iter__(self):
+            yield _demo(rng)
+            raise RuntimeError("killed")
+
+    with pytest.raises(RuntimeError):
+        write_demos(path, {"t": Boom()}, family="toy", env_kwargs={})
+    assert DemoFile(path).num_demos("t") == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]  # no temporary left behind
+
+
+_CALLS = []
+
+
+def _worker(shard):
+    task, seed = shard
+    if seed == 3 and _CALLS.count("armed"):
+        raise KeyboardInterrupt("killed mid-collection")
+    rng = np.random.default_rng(seed)
+    return {task: [_demo(rng, k=seed), _demo(rng, k=seed)]}
+
+
+def test_collection_resumes_without_loss_or_duplicates(tmp_path):
+    shards = [("a", 0), ("b", 1), ("a", 2), ("b", 3), ("a", 4)]
+    meta = dict(family="toy", env_kwargs={}, config_hash="h1", progress=False)
+    clean = C.collect_sharded(tmp_path / "clean.h5", shards, _worker, **meta)
+
+    _CALLS.append("armed")
+    with pytest.raises(KeyboardInterrupt):
+        C.collect_sharded(tmp_path / "resumed.h5", shards, _worker, **meta)
+    done = sorted(p.name for p in (tmp_path / "resumed.h5.shards").iterdir())
+    assert done == ["shard_00000.h5", "shard_00001.h5", "shard_00002.h5"]
+    _CALLS.clear()
+    resumed = C.collect_sharded(tmp_path / "resumed.h5", shards, _worker, **meta)
+    assert not (tmp_path / "resumed.h5.shards").exists()
+
+    a, b = DemoFile(clean).load_all(), DemoFile(resumed).load_all()
+    assert {t: len(v) for t, v in a.items()} == {"a": 6, "b": 4}
+    for task in a:
+        assert [d.attrs["seed"] for d in a[task]] == [d.attrs["seed"] for d in b[task]]
+        for x, y in zip(a[task], b[task]):
+            np.testing.assert_array_equal(x.actions, y.actions)
+
+
+def test_collection_with_a_process_pool(tmp_path):
+    shards = [("a", 0), ("b", 1), ("a", 2)]
+    serial = C.collect_sharded(tmp_path / "s.h5", shards, _worker, family="toy", env_kwargs={},
+                               progress=False)
+    pooled = C.collect_sharded(tmp_path / "p.h5", shards, _worker, family="toy", env_kwargs={},
+                               workers=2, progress=False, mp_context="fork")
+    a, b = DemoFile(serial).load_all(), DemoFile(pooled).load_all()
+    for task in a:
+        for x, y in zip(a[task], b[task]):
+            np.testing.assert_array_equal(x.actions, y.actions)
+
+
+def test_paired_sampler(rng):
+    demos = {t: [_demo(rng, T=5 + i, k=10 * j + i) for i in range(3)] for j, t in enumerate("ab")}
+    s = PairedSampler(demos, batch_tasks=16, pairs_per_demo=4, rng=np.random.default_rng(0),
+                      step_extras=())
+    b = s.sample()
+    assert b.obs["x"].shape == (64, 3) and b.actions.shape == (64, 2)
+    assert b.demo_index.tolist() == np.repeat(np.arange(16), 4).tolist()
+    for i, (task, cond) in enumerate(zip(b.tasks, b.cond)):
+        assert any(cond is d for d in demos[task])
+        rows = b.actions[b.demo_index == i]
+        # the pairs come from one *other* demonstration of the same task
+        owners = [k for k, d in enumerate(demos[task])
+                  if all((d.actions == r).all(1).any() for r in rows)]
+        assert len(owners) == 1 and demos[task][owners[0]] is not cond
+    b2 = PairedSampler(demos, 16, 4, np.random.default_rng(0)).sample()
+    np.testing.assert_array_equal(b.actions, b2.actions)
+
+
+def test_sampler_needs_two_demos(rng):
+    with pytest.raises(ValueError, match="fewer than 2 demonstrations"):
+        PairedSampler({"a": [_demo(rng)]}, 4, 2, rng)
