@@ -90,6 +90,45 @@ class ParticleConfig:
 
 
 @dataclass(frozen=True)
+class StackingDataConfig:
+    """Block stacking data (paper section 5): task set, demonstrations, demonstrator checks."""
+
+    split_seed: int = 0
+    """Seed of the 140 training / 43 test layout split (``osil.stacking.layouts``)."""
+    train_max_stages: int = 3
+    """Collect training demonstrations for the training layouts with at most this many stages
+    (7 covers them all)."""
+    test_max_stages: int = 2
+    """Collect held-out demonstrations for the test layouts with at most this many stages
+    (8 covers them all)."""
+    layouts_per_stage: int = 0
+    """If > 0, at most this many layouts per stage count and split (0: all of them)."""
+    demos_per_task: int = 40
+    """Successful training demonstrations per training layout (the paper: 1000)."""
+    test_demos_per_task: int = 20
+    """Successful demonstrations per layout held out for evaluation (conditioning on unseen
+    demonstrations), for training and test layouts alike."""
+    noise_std: float = 0.1
+    """Std of the Gaussian noise injected into the demonstrator's actions (in [-1, 1])."""
+    bins: tuple[int, ...] = (21, 21, 21, 2)
+    """Bins per action dimension of the stored discretised actions (dx, dy, dz, grip)."""
+    demos_per_shard: int = 10
+    """Demonstrations per collection job (the unit a killed collection resumes from)."""
+    max_attempts_per_demo: int = 4
+    """A shard gives up after this many attempts per wanted demonstration (failures are not
+    stored; a shard that cannot fill its quota raises with the layout's success rate)."""
+    workers: int = 2
+    """Worker processes for collection and demonstrator evaluation."""
+    demonstrator_max_stages: int = 8
+    """Evaluate the scripted demonstrator on layouts of 1..this many stages."""
+    demonstrator_episodes: int = 40
+    """Demonstrator episodes per stage count (spread over that count's layouts), per noise
+    setting, for the Demo column and Table 7."""
+    seed: int = 0
+    """Master seed of block placements and injected noise."""
+
+
+@dataclass(frozen=True)
 class _Registry:
     configs: dict[str, type] = field(default_factory=dict)
     presets: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -144,6 +183,23 @@ def _particle_presets() -> dict[str, ParticleConfig]:
 register("particle", ParticleConfig, _particle_presets())
 
 
+def _stacking_data_presets() -> dict[str, StackingDataConfig]:
+    small = StackingDataConfig()
+    ci = dataclasses.replace(
+        small, train_max_stages=1, test_max_stages=2, layouts_per_stage=2, demos_per_task=3,
+        test_demos_per_task=2, demos_per_shard=3, demonstrator_max_stages=2,
+        demonstrator_episodes=2,
+    )
+    paper = dataclasses.replace(
+        small, train_max_stages=7, test_max_stages=8, demos_per_task=1000,
+        test_demos_per_task=100, demos_per_shard=50, workers=16, demonstrator_episodes=1000,
+    )
+    return {"ci": ci, "small": small, "paper": paper}
+
+
+register("stacking_data", StackingDataConfig, _stacking_data_presets())
+
+
 def resolve_scale(scale: str) -> str:
     """The scale to run at: ``OSIL_SCALE`` if set, else ``scale``; validated."""
     scale = os.environ.get("OSIL_SCALE") or scale
@@ -193,3 +249,80 @@ def config_hash(obj: Any, length: int = 12) -> str:
         obj = {"__class__": type(obj).__name__, **config_dict(obj)}
     text = json.dumps(obj, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:length]
+
+
+@dataclass(frozen=True)
+class StackingConfig:
+    """Block stacking policies (paper sections 4-5, appendix B): BC, DAgger, Snapshot and
+    Final-state variants, their training, evaluation and stage-wise learning curves."""
+
+    data_scale: str = "small"
+    """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
+    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state")
+    """Variants: ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
+    ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger)."""
+    D: int = 32
+    """Per-block embedding size of the demonstration and context networks (paper: 64)."""
+    heads: int = 2
+    """Query heads of the attention layers."""
+    hidden: tuple[int, ...] = (128, 128)
+    """Manipulation network MLP widths (paper: not stated; 256 x 2 in the network default)."""
+    action_head: str = "continuous"
+    """``continuous`` (l2 on the noise-free action; ensembles average means) or ``discrete``
+    (cross-entropy over ``bins``; ensembles average distributions). Default by measurement: a
+    prototype found l2 far ahead of 11-bin CE at a CPU budget."""
+    bins: tuple[int, ...] = (11, 11, 11, 2)
+    """Bins per action dimension of the discrete head."""
+    dropout_p: float = 0.95
+    """Temporal dropout: share of demonstration steps thrown away (section 4.1)."""
+    batch_tasks: int = 8
+    """Conditioning demonstrations (tasks drawn with replacement) per batch."""
+    pairs_per_demo: int = 8
+    """Observation-action pairs per conditioning demonstration (from another trajectory)."""
+    bc_iterations: int = 3000
+    """Behavioural cloning iterations (also the pre-training of every DAgger variant)."""
+    dagger_rounds: int = 2
+    """DAgger rounds after the BC pre-training (each: roll out, label, aggregate, retrain)."""
+    dagger_episodes_per_task: int = 8
+    """Rollouts per training task per DAgger round."""
+    dagger_iterations: int = 1500
+    """Training iterations per DAgger round."""
+    iterations_per_epoch: int = 100
+    """Iterations per epoch (one history row; checkpoints every epoch)."""
+    stagewise_every_epochs: int = 10
+    """Stage-wise evaluation (appendix B.5, Figure 7) every this many epochs (0: never)."""
+    stagewise_episodes: int = 2
+    """Stage-wise episodes per training task and stage at each evaluation point."""
+    ensemble: int = 10
+    """K downsampled copies of the demonstration whose predictions are averaged (full)."""
+    eval_episodes_per_task: int = 10
+    """Evaluation episodes per task, each conditioned on a different held-out demonstration
+    (cycled when the task has fewer; the paper: 100)."""
+    eval_workers: int = 2
+    """Worker processes for evaluation and DAgger rollouts."""
+    batch_envs: int = 16
+    """Environments stepped in lockstep per worker (one network forward per step)."""
+    torch_threads: int = 1
+    """Torch intra-op threads (1: measured fastest on a shared 2-core CPU)."""
+    seed: int = 0
+    """Master seed of network init, batches, rollouts and evaluation placements."""
+
+
+def _stacking_presets() -> dict[str, StackingConfig]:
+    small = StackingConfig()
+    ci = dataclasses.replace(
+        small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
+        bc_iterations=40, dagger_rounds=1, dagger_episodes_per_task=2, dagger_iterations=20,
+        iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
+        eval_episodes_per_task=2, eval_workers=1, batch_envs=8,
+    )
+    paper = dataclasses.replace(
+        small, data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64, bc_iterations=100_000,
+        dagger_rounds=5, dagger_episodes_per_task=20, dagger_iterations=20_000,
+        iterations_per_epoch=500, stagewise_every_epochs=4, stagewise_episodes=10,
+        eval_episodes_per_task=100, eval_workers=16,
+    )
+    return {"ci": ci, "small": small, "paper": paper}
+
+
+register("stacking", StackingConfig, _stacking_presets())

@@ -9,6 +9,7 @@ config. Runs at ``ci`` scale write into a scratch folder (``scratch/figures-ci``
 from __future__ import annotations
 
 import datetime as _dt
+import fcntl
 import json
 import os
 import subprocess
@@ -74,6 +75,12 @@ class Outputs:
         self.commit = git_commit()
 
     def _record(self, name: str, files: list[str], kind: str, caption: str) -> None:
+        # notebooks may run side by side: serialise the manifest's read-modify-write
+        with open(self.directory / ".manifest.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            self._record_locked(name, files, kind, caption)
+
+    def _record_locked(self, name: str, files: list[str], kind: str, caption: str) -> None:
         path = self.directory / MANIFEST
         manifest = json.loads(path.read_text()) if path.exists() else {}
         manifest[name] = {

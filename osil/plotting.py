@@ -37,13 +37,32 @@ def side_by_side(
         sub = ours[ours[column] == key].set_index(index).sort_index()
         label = names.get(key, key)
         succ = np.rint(sub["success"] * sub["episodes"]).astype(int)
-        out[(label, "ours")] = [rate_cell(s, n) for s, n in zip(succ, sub["episodes"])]
+        out[(label, "ours")] = [rate_cell(int(s), int(n)) for s, n in zip(succ, sub["episodes"])]
         out[(label, "paper")] = [
             f"{paper.loc[i, key]:.1f}%" if key in paper and i in paper.index else "-"
             for i in sub.index
         ]
         idx = sub.index
     table = pd.DataFrame(out, index=idx)
+    table.columns = pd.MultiIndex.from_tuples(table.columns)
+    return table
+
+
+def breakdown_side_by_side(ours: dict[str, pd.DataFrame], paper: pd.DataFrame) -> pd.DataFrame:
+    """Failure breakdowns (percent per outcome class, by stages) of ours beside the paper's.
+
+    ``ours`` maps a label to a table with the outcome classes as columns plus ``episodes``.
+    Rows are our stage counts; each class gets one column per source.
+    """
+    index = sorted(set().union(*(df.index for df in ours.values())))
+    cols = {}
+    for cls in paper.columns:
+        for label, df in ours.items():
+            cols[(cls, label)] = df.reindex(index)[cls]
+        cols[(cls, "paper")] = paper.reindex(index)[cls]
+    for label, df in ours.items():
+        cols[("episodes", label)] = df.reindex(index)["episodes"]
+    table = pd.DataFrame(cols, index=pd.Index(index, name="stages"))
     table.columns = pd.MultiIndex.from_tuples(table.columns)
     return table
 

@@ -63,7 +63,7 @@ def test_outputs_write_files_and_manifest(tmp_path):
     ax.plot([0, 1])
     out.save_figure(fig, "fig")
     out.save_table(pd.DataFrame({"a": [1.0]}), "tab", caption="cap")
-    names = sorted(p.name for p in tmp_path.iterdir())
+    names = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("."))
     assert names == ["fig.pdf", "fig.png", "manifest.json", "tab.csv", "tab.md"]
     manifest = json.loads((tmp_path / "manifest.json").read_text())
     assert manifest["fig"]["notebook"] == "99_test.ipynb"

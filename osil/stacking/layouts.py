@@ -294,7 +294,9 @@ class Layout:
     def relabel(self, mapping: Sequence[int]) -> Layout:
         """Apply the block permutation ``i -> mapping[i]``."""
         if sorted(mapping) != list(range(self.num_blocks)):
-            raise ValueError(f"mapping {mapping!r} is not a permutation of 0..{self.num_blocks - 1}")
+            raise ValueError(
+                f"mapping {mapping!r} is not a permutation of 0..{self.num_blocks - 1}"
+            )
         return Layout(tuple("".join(LETTERS[mapping[block_index(c)]] for c in t)
                             for t in self.towers))
 

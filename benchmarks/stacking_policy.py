@@ -1,0 +1,131 @@
+"""Speed of the block-stacking policy: training, acting, batched evaluation (one run, ratios).
+
+    python benchmarks/stacking_policy.py [--iters 5] [--episodes 8]
+
+Prints, measured in this run:
+
+* training samples/s (T=50 downsampled steps, 10 blocks, 64 observations over 8
+  demonstrations, paper-size network D=64) at 1 and 2 torch threads;
+* ms per action with the demonstration embedding cached (10-copy ensemble);
+* policy time per environment step when 16 environments share one forward vs one at a time;
+* evaluation episodes/s end to end (untrained policy: episodes run to the time limit) with 1 and
+  2 worker processes.
+
+On a shared CPU the numbers move with the other jobs' load: compare ratios within one run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+
+def training_rate(threads: int, iters: int) -> float:
+    from osil.nn.weightnorm import data_dependent_init
+    from osil.stacking.network import Demo, Observation, StackingNetConfig, StackingPolicyNet
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    B, K, T, N = 8, 8, 1000, 10  # dropout 0.95 keeps 50 of 1000 steps
+    demo = Demo(torch.randn(B, T, N, 3) * 0.2, torch.randn(B, T, 2))
+    obs = Observation(torch.randn(B * K, N, 3) * 0.2, torch.randn(B * K, 2))
+    di = torch.arange(B).repeat_interleave(K)
+    target = torch.rand(B * K, 4) * 2 - 1
+    net = StackingPolicyNet(StackingNetConfig(D=64, action_head="continuous"))
+    g = torch.Generator().manual_seed(0)
+    data_dependent_init(net, demo, obs, di, generator=g)
+    opt = torch.optim.Adamax(net.parameters(), lr=1e-3)
+
+    def step():
+        loss = net.loss(net(demo, obs, di, generator=g), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    tic = time.perf_counter()
+    for _ in range(iters):
+        step()
+    return B * K * iters / (time.perf_counter() - tic)
+
+
+def scripted_demos(layout: str, n: int):
+    from osil.stacking.dataset import episode_to_demo
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    out = []
+    for s in range(n):
+        env = load(layout, seed=s)
+        ep = run_episode(env, ScriptedPolicy.for_env(env))
+        out.append(episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"]))
+    return out
+
+
+def acting(demos, reps: int) -> dict:
+    from osil.stacking.network import StackingNetConfig, StackingPolicyNet
+    from osil.stacking.policy import LearnedPolicy
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    net = StackingPolicyNet(StackingNetConfig(D=64, action_head="continuous")).eval()
+    conds = [demos[i % len(demos)] for i in range(16)]
+    pol = LearnedPolicy(net, conds, copies=10, seed=0)
+    obs = [{"block_rel": d.obs["block_rel"][0], "gripper_state": d.obs["gripper_state"][0]}
+           for d in conds]
+    pol.act(obs[:1], [0])
+    tic = time.perf_counter()
+    for _ in range(reps):
+        pol.act(obs[:1], [0])
+    one = (time.perf_counter() - tic) / reps
+    tic = time.perf_counter()
+    for _ in range(reps):
+        pol.act(obs)
+    batched = (time.perf_counter() - tic) / reps
+    return {"ms_per_action": 1e3 * one, "ms_per_env_step_alone": 1e3 * one,
+            "ms_per_env_step_batched16": 1e3 * batched / 16}
+
+
+def evaluation_rate(demos, episodes: int, workers: int) -> dict:
+    from osil.stacking import evaluation as EV
+    from osil.stacking.network import StackingNetConfig, StackingPolicyNet
+
+    torch.manual_seed(0)
+    net = StackingPolicyNet(StackingNetConfig(D=32, hidden=(128, 128),
+                                              action_head="continuous"))
+    spec = EV.NetSpec.from_net(net, copies=10)
+    eps = EV.make_episodes({"ab_c": demos}, episodes, seed=0)
+    _, stats = EV.run_episodes(spec, eps, workers=workers, batch_envs=16)
+    return {"episodes_per_s": episodes / stats["wall_s"], **stats}
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--iters", type=int, default=5, help="timed training iterations")
+    p.add_argument("--reps", type=int, default=20, help="timed acting calls")
+    p.add_argument("--episodes", type=int, default=8, help="evaluation episodes")
+    args = p.parse_args(argv)
+
+    t1 = training_rate(1, args.iters)
+    t2 = training_rate(2, args.iters)
+    print(f"training samples/s  1 thread {t1:7.1f}   2 threads {t2:7.1f}   ratio 2/1 "
+          f"{t2 / t1:.2f}")
+    demos = scripted_demos("ab c", 2)
+    a = acting(demos, args.reps)
+    print(f"ms per action (embedding cached, 10 copies)      {a['ms_per_action']:.2f}")
+    print(f"policy ms per env step: alone {a['ms_per_env_step_alone']:.2f}   16 batched "
+          f"{a['ms_per_env_step_batched16']:.2f}   speed-up "
+          f"{a['ms_per_env_step_alone'] / a['ms_per_env_step_batched16']:.1f}x")
+    e1 = evaluation_rate(demos, args.episodes, 1)
+    e2 = evaluation_rate(demos, args.episodes, 2)
+    print(f"evaluation episodes/s  1 worker {e1['episodes_per_s']:.2f}   2 workers "
+          f"{e2['episodes_per_s']:.2f}   ratio {e2['episodes_per_s'] / e1['episodes_per_s']:.2f}"
+          f"   (1 worker: policy {e1['policy_s']:.1f} s, env {e1['env_s']:.1f} s, "
+          f"{e1['steps']} env steps)")
+    torch.set_num_threads(1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,182 @@
+"""Weight normalisation with data-dependent initialisation (Salimans & Kingma, 2016).
+
+Appendix B.1 of the paper: "We use weight normalization with data-dependent initialization for all
+dense and convolution operations." Each layer's weight is reparameterised per output unit as
+
+    w = g * v / ||v||
+
+and :func:`data_dependent_init` runs one forward pass on example data in which every layer, when
+first reached, sets ``g = init_scale / std(t)`` and ``b = -mean(t) * g`` where ``t = x @ (v/||v||)``
+is its pre-activation; its output (which the next layer sees) then has zero mean and unit variance
+per output unit over the example batch. Layers are initialised in call order, so each one is
+normalised on the statistics of the already initialised layers before it.
+
+Masking: every ``forward`` takes an optional bool ``mask`` (``True`` = real position). Masked
+positions are left out of the init statistics. :class:`WNConv1d` also zeroes its input at masked
+time steps, so padded steps behave exactly like the zero padding beyond the sequence end.
+
+Without :func:`data_dependent_init` a layer starts as the matching ``torch.nn`` layer (same default
+init, ``g = ||v||``).
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+_MIN_STD = 1e-6  # units whose init pre-activation is (numerically) constant keep their gain
+
+
+class _WeightNorm(nn.Module):
+    """Shared parameters ``v``, ``g``, ``bias`` and the init-mode statistics."""
+
+    _norm_dims: tuple[int, ...]  # the dims of ``v`` that ||v|| is taken over
+
+    def _setup(self, v: torch.Tensor, bias: torch.Tensor | None, init_scale: float) -> None:
+        self.v = nn.Parameter(v)  # (out, ...)
+        self.g = nn.Parameter(v.detach().flatten(1).norm(dim=1))  # (out,)
+        self.bias = nn.Parameter(bias) if bias is not None else None  # (out,)
+        self.init_scale = init_scale
+        self.ddi_pending = False  # set by data_dependent_init
+
+    def direction(self) -> torch.Tensor:
+        """``v / ||v||`` per output unit, same shape as ``v``."""
+        norm = self.v.flatten(1).norm(dim=1).clamp_min(1e-12)  # (out,)
+        return self.v / norm.view(-1, *([1] * (self.v.dim() - 1)))
+
+    @property
+    def weight(self) -> torch.Tensor:
+        return self.direction() * self.g.view(-1, *([1] * (self.v.dim() - 1)))
+
+    @torch.no_grad()
+    def _init_from(self, t: torch.Tensor, valid: torch.Tensor | None) -> None:
+        """Set ``g`` and ``bias`` from pre-activations ``t`` (rows, out) of the valid rows."""
+        if valid is not None:
+            t = t[valid]  # (rows_valid, out)
+        if t.shape[0] == 0:
+            raise ValueError("data-dependent init got no valid (unmasked) positions")
+        mean = t.mean(0)  # (out,)
+        std = t.var(0, unbiased=False).sqrt()  # (out,)
+        ok = std > _MIN_STD
+        g = torch.where(ok, self.init_scale / std.clamp_min(_MIN_STD), self.g)  # (out,)
+        self.g.copy_(g)
+        if self.bias is not None:
+            self.bias.copy_(-mean * g)
+        self.ddi_pending = False
+
+
+class WNLinear(_WeightNorm):
+    """Weight-normalised dense layer on the last axis: ``(..., in) -> (..., out)``.
+
+    ``forward(x, mask=None)``: ``mask`` is bool, broadcastable to ``x.shape[:-1]``; it only matters
+    in init mode (masked rows are left out of the statistics).
+    """
+
+    def __init__(
+        self, in_features: int, out_features: int, bias: bool = True, init_scale: float = 1.0
+    ):
+        super().__init__()
+        ref = nn.Linear(in_features, out_features, bias=bias)  # torch default init
+        self.in_features, self.out_features = in_features, out_features
+        self._setup(
+            ref.weight.detach().clone(), ref.bias.detach().clone() if bias else None, init_scale
+        )
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if self.ddi_pending:
+            t = F.linear(x, self.direction()).reshape(-1, self.out_features)  # (rows, out)
+            valid = None
+            if mask is not None:
+                valid = mask.expand(x.shape[:-1]).reshape(-1)  # (rows,)
+            self._init_from(t, valid)
+        return F.linear(x, self.weight, self.bias)  # (..., out)
+
+    def extra_repr(self) -> str:
+        return f"{self.in_features}, {self.out_features}, bias={self.bias is not None}"
+
+
+class WNConv1d(_WeightNorm):
+    """Weight-normalised 1-D convolution ``(B, C_in, L) -> (B, C_out, L)`` (length preserved).
+
+    Args:
+        padding: ``"causal"`` (output ``t`` sees inputs ``t - (k-1)·dilation .. t``) or ``"same"``
+            (``(k-1)·dilation`` zeros split as PyTorch's ``padding="same"``: ``total // 2`` on the
+            left, the rest on the right; for kernel 2 this looks ``dilation - dilation//2`` ahead).
+
+    ``forward(x, mask=None)``: ``mask (B, L)`` bool, real time steps; the input is zeroed at masked
+    steps and the init statistics use only the outputs at real steps.
+    """
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int,
+        dilation: int = 1,
+        padding: str = "causal",
+        bias: bool = True,
+        init_scale: float = 1.0,
+    ):
+        super().__init__()
+        if padding not in ("causal", "same"):
+            raise ValueError(f"padding must be 'causal' or 'same', got {padding!r}")
+        ref = nn.Conv1d(in_channels, out_channels, kernel_size, dilation=dilation, bias=bias)
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.dilation, self.padding = kernel_size, dilation, padding
+        total = (kernel_size - 1) * dilation
+        self._pad = (total, 0) if padding == "causal" else (total // 2, total - total // 2)
+        self._setup(
+            ref.weight.detach().clone(), ref.bias.detach().clone() if bias else None, init_scale
+        )
+
+    def forward(self, x: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        if mask is not None:
+            x = x * mask.unsqueeze(1).to(x.dtype)  # (B, C_in, L) padded steps -> 0
+        x = F.pad(x, self._pad)  # (B, C_in, L + (k-1)·dilation)
+        if self.ddi_pending:
+            t = F.conv1d(x, self.direction(), dilation=self.dilation)  # (B, C_out, L)
+            t = t.transpose(1, 2).reshape(-1, self.out_channels)  # (B·L, C_out)
+            self._init_from(t, None if mask is None else mask.reshape(-1))
+        return F.conv1d(x, self.weight, self.bias, dilation=self.dilation)  # (B, C_out, L)
+
+    def extra_repr(self) -> str:
+        return (
+            f"{self.in_channels}, {self.out_channels}, kernel_size={self.kernel_size}, "
+            f"dilation={self.dilation}, padding={self.padding!r}"
+        )
+
+
+def weightnorm_layers(model: nn.Module) -> list[tuple[str, _WeightNorm]]:
+    """All weight-normalised layers of ``model`` as ``(name, module)``."""
+    return [(n, m) for n, m in model.named_modules() if isinstance(m, _WeightNorm)]
+
+
+def data_dependent_init(model: nn.Module, *example_inputs, **example_kwargs) -> nn.Module:
+    """Data-dependent init of every :class:`WNLinear` / :class:`WNConv1d` in ``model``.
+
+    Runs ``model(*example_inputs, **example_kwargs)`` once under ``torch.no_grad()`` (in the
+    model's current train/eval mode); each layer initialises itself the first time it is called.
+    Warns about layers the pass did not reach (they keep their previous ``g``/``bias``).
+    Returns ``model``.
+    """
+    layers = weightnorm_layers(model)
+    for _, m in layers:
+        m.ddi_pending = True
+    try:
+        with torch.no_grad():
+            model(*example_inputs, **example_kwargs)
+    finally:
+        missed = [n for n, m in layers if m.ddi_pending]
+        for _, m in layers:
+            m.ddi_pending = False
+    if missed:
+        warnings.warn(
+            f"data_dependent_init: {len(missed)} layers not reached: {missed[:5]}", stacklevel=2
+        )
+    return model
+
+
+__all__ = ["WNConv1d", "WNLinear", "data_dependent_init", "weightnorm_layers"]

@@ -1,0 +1,86 @@
+"""DAgger for block stacking (section 3.3, appendix B.5).
+
+One round: roll the current policy out on the training tasks, each episode conditioned on a
+training demonstration of its task; label every visited state with the scripted demonstrator's
+noise-free action (``ScriptedPolicy.act``, computed from the observation alone); store each
+rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the policy did,
+``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the earlier
+rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
+conditioning on expert demonstrations (:class:`osil.stacking.policy.PairSampler` ``extra``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from osil.data.hdf5 import Demo as StoredDemo
+from osil.stacking.actions import discretise
+from osil.stacking.evaluation import NetSpec, make_episodes, run_episodes
+
+
+def rollout_to_demo(row: dict, bins: Sequence[int]) -> StoredDemo:
+    """A recorded episode row (``run_lockstep(record=True)``) as a labelled Demo."""
+    tr = row["trajectory"]
+    labels = tr["labels"]
+    ends = row.get("stage_ends") or []
+    return StoredDemo(
+        obs={k: np.asarray(v, np.float32) for k, v in tr["observations"].items()},
+        actions=np.asarray(tr["actions"], np.float32),
+        extras={
+            "actions_clean": labels.astype(np.float32),
+            "actions_discrete": discretise(labels, bins).astype(np.int16),
+            "stage_ends": np.asarray(ends, np.int32),
+        },
+        attrs={"layout": row["layout"], "outcome": row["outcome"],
+               "success": bool(row["success"]), "source": "dagger", "seed": int(row["seed"])},
+    )
+
+
+def rows_to_demos(rows: Sequence[dict], bins: Sequence[int]) -> dict[str, list[StoredDemo]]:
+    out: dict[str, list[StoredDemo]] = {}
+    for r in rows:
+        if r["steps"] > 0:
+            out.setdefault(r["task"], []).append(rollout_to_demo(r, bins))
+    return out
+
+
+def collect_rollouts(
+    net,
+    demos: Mapping[str, Sequence[StoredDemo]],
+    episodes_per_task: int,
+    seed: int,
+    *,
+    bins: Sequence[int] = (21, 21, 21, 2),
+    copies: int = 10,
+    workers: int = 1,
+    batch_envs: int = 16,
+    start_stages: str | int = 0,
+) -> tuple[dict[str, list[StoredDemo]], list[dict]]:
+    """Roll ``net`` out (greedy, ``copies`` ensemble) on the tasks of ``demos``, conditioned on
+    those demonstrations; return the labelled rollouts per task and the episode rows (without
+    trajectories). ``start_stages="all"``: also from every stage start, one stage each."""
+    eps = make_episodes(demos, episodes_per_task, seed, start_stages=start_stages,
+                        one_stage=start_stages == "all")
+    spec = NetSpec.from_net(net, copies, seed)
+    rows, _ = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=True)
+    new = rows_to_demos(rows, bins)
+    return new, [{k: v for k, v in r.items() if k != "trajectory"} for r in rows]
+
+
+def aggregate(*parts: Mapping[str, Sequence[StoredDemo]]) -> dict[str, list[StoredDemo]]:
+    """Union of per-task trajectory lists (in order)."""
+    out: dict[str, list[StoredDemo]] = {}
+    for p in parts:
+        for task, ds in p.items():
+            out.setdefault(task, []).extend(ds)
+    return out
+
+
+def num_pairs(demos: Mapping[str, Sequence[StoredDemo]]) -> int:
+    """Labelled observation-action pairs held."""
+    return int(sum(d.num_steps for ds in demos.values() for d in ds))
+
+
+__all__ = ["aggregate", "collect_rollouts", "num_pairs", "rollout_to_demo", "rows_to_demos"]

@@ -1,0 +1,397 @@
+"""Batched evaluation of block-stacking policies (section 5.1, appendix B.4 and B.5).
+
+* Episodes: per task, ``episodes_per_task`` configurations, episode ``e`` conditioned on held-out
+  demonstration ``e mod n`` of the task and started from a placement seeded by
+  ``seed_for(seed, task, e, start_stage)`` (so results do not depend on workers or batching).
+* Lockstep: a worker keeps up to ``batch_envs`` environments running at once and asks its policy
+  for the actions of all of them in ONE call (for a learned policy one network forward); a
+  finished environment is refilled with the next episode. Environments are reused per layout
+  (reseeded, so an episode is the same as in a fresh environment).
+* Workers: the episode list is cut into contiguous chunks run by a spawn pool
+  (:func:`osil.stacking.dataset.run_jobs`); policies travel as picklable specs
+  (:class:`NetSpec`, :class:`ScriptedSpec`, :class:`ZeroSpec`).
+* Every episode's outcome class is kept (``osil.stacking.outcomes.Outcome`` values: success,
+  recoverable failure (timed out), manipulation failure, wrong move); :func:`success_table`
+  groups by split and number of stages with episode counts and 95% Wilson intervals.
+* Stage-wise evaluation (appendix B.5, Figure 7): :func:`evaluate_stagewise` resets to the start
+  of stage ``k`` (``start_stage=k``: the first ``k`` stackings done) and runs for at most one
+  stage (``steps_per_stage`` steps); success = stage ``k+1`` completed. :class:`StagewiseCallback`
+  runs it during training for the learning curves.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import torch
+
+from osil.data.hdf5 import Demo as StoredDemo
+from osil.stacking.dataset import layout_of, run_jobs, seed_for
+from osil.stacking.outcomes import Outcome
+from osil.stats import Rate
+from osil.train import Callback
+
+SUCCESS = Outcome.SUCCESS.value
+
+
+# ------------------------------------------------------------------------------ policy specs
+
+@dataclass
+class NetSpec:
+    """A trained network (config + CPU state dict), acted greedily with a ``copies`` ensemble."""
+
+    config: Any
+    state: dict
+    copies: int = 10
+    seed: int = 0
+    device: str = "cpu"
+
+    @classmethod
+    def from_net(cls, net, copies: int = 10, seed: int = 0, device: str = "cpu") -> NetSpec:
+        state = {k: v.detach().cpu().clone() for k, v in net.state_dict().items()}
+        return cls(net.config, state, copies, seed, device)
+
+    def build(self):
+        from osil.stacking.network import StackingPolicyNet
+
+        net = StackingPolicyNet(self.config)
+        net.load_state_dict(self.state)
+        return net.to(self.device).eval()
+
+    def actor(self, episodes: list[dict]) -> _Actor:
+        return _NetActor(self, episodes)
+
+
+@dataclass
+class ScriptedSpec:
+    """The scripted demonstrator (the paper's "Demo" policy), with injected noise."""
+
+    noise_std: float = 0.0
+
+    def actor(self, episodes: list[dict]) -> _Actor:
+        return _ScriptedActor(self.noise_std)
+
+
+@dataclass
+class ZeroSpec:
+    """A do-nothing policy (zero motion, gripper open): times out, a recoverable failure."""
+
+    def actor(self, episodes: list[dict]) -> _Actor:
+        return _Actor()
+
+
+class _Actor:
+    """Acts for environment slots; ``begin`` is called when a slot starts episode ``e``."""
+
+    def begin(self, slot: int, e: int, env, episode: dict) -> None:
+        pass
+
+    def act(self, slots: list[int], episodes: list[int], observations: list[dict]) -> np.ndarray:
+        return np.zeros((len(slots), 4), np.float32)
+
+
+class _NetActor(_Actor):
+    def __init__(self, spec: NetSpec, episodes: list[dict]):
+        from osil.stacking.policy import LearnedPolicy
+
+        self.policy = LearnedPolicy(spec.build(), [ep["demo"] for ep in episodes],
+                                    copies=spec.copies, seed=spec.seed)
+
+    def act(self, slots, episodes, observations):
+        return self.policy.act(observations, episodes)
+
+
+class _ScriptedActor(_Actor):
+    def __init__(self, noise_std: float):
+        self.noise_std = noise_std
+        self.policies: dict[int, Any] = {}
+
+    def begin(self, slot, e, env, episode):
+        from osil.stacking.demonstrator import ScriptedPolicy
+
+        rng = np.random.default_rng(seed_for(episode["seed"], "noise"))
+        self.policies[slot] = ScriptedPolicy.for_env(env, noise_std=self.noise_std, rng=rng)
+
+    def act(self, slots, episodes, observations):
+        return np.stack([self.policies[s](o) for s, o in zip(slots, observations)])
+
+
+# ------------------------------------------------------------------------------ lockstep runner
+
+def _new_env(layout: str, seed: int, start_stage: int):
+    from osil.stacking.task import load
+
+    return load(layout, seed=seed, start_stage=start_stage)
+
+
+def run_lockstep(
+    actor: _Actor,
+    episodes: Sequence[dict],
+    batch_envs: int = 16,
+    record: bool = False,
+) -> tuple[list[dict], dict]:
+    """Run ``episodes`` (dicts: ``layout``, ``seed``, ``start_stage``, ``one_stage``, plus any
+    metadata copied to the row) with up to ``batch_envs`` environments stepped together.
+
+    ``record=True`` also returns each episode's visited observations, executed actions and the
+    scripted demonstrator's noise-free label of every visited state (for DAgger), under
+    ``row["trajectory"]``.
+
+    Returns (rows in episode order, timing stats: ``policy_s``, ``env_s``, ``steps``, ``calls``).
+    """
+    from osil.stacking.demonstrator import ScriptedPolicy
+
+    pending = list(range(len(episodes)))[::-1]
+    free_envs: dict[str, list] = {}
+    slots: dict[int, dict] = {}  # slot -> state
+    rows: list[dict | None] = [None] * len(episodes)
+    stats = {"policy_s": 0.0, "env_s": 0.0, "steps": 0, "calls": 0}
+
+    def start(slot: int) -> None:
+        e = pending.pop()
+        ep = episodes[e]
+        k = int(ep.get("start_stage", 0))
+        pool = free_envs.setdefault(ep["layout"], [])
+        if pool:
+            env = pool.pop()
+            env.random_state.seed(int(ep["seed"]) % (2**32))
+        else:
+            env = _new_env(ep["layout"], int(ep["seed"]) % (2**32), k)
+        env.task.set_start_stage(k)
+        ts = env.reset()
+        task = env.task
+        limit = task.steps_per_stage if ep.get("one_stage") else task.time_limit_steps
+        st = {"e": e, "env": env, "ts": ts, "steps": 0, "limit": limit, "start": k,
+              "best": task.stages_completed(), "boundaries": []}
+        if record:
+            st["obs"] = [ts.observation]
+            st["actions"] = []
+            st["labeller"] = ScriptedPolicy.for_env(env)
+        slots[slot] = st
+        actor.begin(slot, e, env, ep)
+
+    def finish(slot: int) -> None:
+        st = slots.pop(slot)
+        ep, env = episodes[st["e"]], st["env"]
+        task = env.task
+        done = task.stages_completed()
+        timed_out = st["steps"] >= st["limit"]
+        if ep.get("one_stage"):
+            success = done >= st["start"] + 1
+            outcome = SUCCESS if success else task.outcome(timed_out=timed_out).value
+            if not success and outcome == SUCCESS:  # cannot happen; keep the classes consistent
+                outcome = Outcome.RECOVERABLE.value
+        else:
+            outcome = task.outcome(timed_out=timed_out).value
+            success = outcome == SUCCESS
+        row = {k: v for k, v in ep.items() if k not in ("demo", "layout_obj")}
+        row.update(outcome=outcome, success=bool(success), steps=st["steps"],
+                   stages_completed=int(done), stage_ends=list(st["boundaries"]))
+        if record:
+            obs = st["obs"]
+            labels = [st["labeller"].act(o) for o in obs[:-1]]
+            row["trajectory"] = {
+                "observations": {k: np.stack([o[k] for o in obs]) for k in obs[0]},
+                "actions": np.asarray(st["actions"], np.float32).reshape(-1, 4),
+                "labels": np.asarray(labels, np.float32).reshape(-1, 4),
+            }
+        rows[st["e"]] = row
+        free_envs.setdefault(ep["layout"], []).append(env)
+
+    for slot in range(min(batch_envs, len(pending))):
+        start(slot)
+    while slots:
+        active = sorted(slots)
+        tic = time.perf_counter()
+        actions = actor.act(active, [slots[s]["e"] for s in active],
+                            [slots[s]["ts"].observation for s in active])
+        stats["policy_s"] += time.perf_counter() - tic
+        stats["calls"] += 1
+        tic = time.perf_counter()
+        for s, a in zip(active, actions):
+            st = slots[s]
+            a = np.asarray(a, np.float32)
+            st["ts"] = st["env"].step(a)
+            st["steps"] += 1
+            stats["steps"] += 1
+            if record:
+                st["actions"].append(a)
+                st["obs"].append(st["ts"].observation)
+            task = st["env"].task
+            one = episodes[st["e"]].get("one_stage")
+            done = task.stages_completed() if (one or record) else st["best"]
+            while done > st["best"]:
+                st["best"] += 1
+                if st["best"] > st["start"]:
+                    st["boundaries"].append(st["steps"])
+            one_done = one and done >= st["start"] + 1
+            if st["ts"].last() or st["steps"] >= st["limit"] or one_done:
+                finish(s)
+                if pending:
+                    start(s)
+        stats["env_s"] += time.perf_counter() - tic
+    return rows, stats  # type: ignore[return-value]
+
+
+def _run_job(job: dict) -> tuple[list[dict], dict]:
+    """Worker: one chunk of episodes with one actor."""
+    torch.set_num_threads(job.get("threads", 1))
+    actor = job["spec"].actor(job["episodes"])
+    return run_lockstep(actor, job["episodes"], job["batch_envs"], job.get("record", False))
+
+
+def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: int = 16,
+                 record: bool = False, progress: bool = False, threads: int = 1,
+                 ) -> tuple[pd.DataFrame | list[dict], dict]:
+    """Run ``episodes`` with the policy ``spec`` over ``workers`` processes (contiguous chunks;
+    results in episode order). Returns (rows, summed timing stats incl. ``wall_s``)."""
+    tic = time.perf_counter()
+    n = len(episodes)
+    chunks = max(1, min(n, workers))
+    bounds = np.linspace(0, n, chunks + 1).astype(int)
+    jobs = [{"spec": spec, "episodes": episodes[a:b], "batch_envs": batch_envs,
+             "record": record, "threads": threads}
+            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    if workers <= 1:
+        torch_threads = torch.get_num_threads()
+        results = [_run_job(j) for j in jobs]
+        torch.set_num_threads(torch_threads)
+    else:
+        results = run_jobs(_run_job, jobs, workers, progress)
+    rows = [r for chunk, _ in results for r in chunk]
+    stats = {k: sum(s[k] for _, s in results) for k in ("policy_s", "env_s", "steps", "calls")}
+    stats["wall_s"] = time.perf_counter() - tic
+    stats["episodes"] = n
+    return rows, stats
+
+
+# ------------------------------------------------------------------------------ evaluations
+
+def make_episodes(
+    demos: Mapping[str, Sequence[StoredDemo]],
+    episodes_per_task: int,
+    seed: int,
+    split_of: Mapping[str, str] | None = None,
+    start_stages: str | int = 0,
+    one_stage: bool = False,
+) -> list[dict]:
+    """Episode specs: per task ``episodes_per_task`` configurations, episode ``e`` conditioned on
+    demonstration ``e mod n``. ``start_stages="all"``: one set per stage start ``k``."""
+    out = []
+    for task in sorted(demos):
+        lay = layout_of(task)
+        ks = range(lay.num_stages) if start_stages == "all" else [int(start_stages)]
+        for k in ks:
+            for e in range(episodes_per_task):
+                d = demos[task][e % len(demos[task])]
+                out.append({
+                    "task": task, "layout": str(lay), "stages": lay.num_stages,
+                    "blocks": lay.num_blocks, "split": (split_of or {}).get(task, "train"),
+                    "episode": e, "demo": d, "demo_slot": e % len(demos[task]),
+                    "seed": seed_for(seed, task, e, k), "start_stage": k,
+                    "stage": k + 1, "one_stage": bool(one_stage),
+                })
+    return out
+
+
+def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]], episodes_per_task: int, seed: int,
+             split_of: Mapping[str, str] | None = None, *, workers: int = 1,
+             batch_envs: int = 16, progress: bool = False) -> pd.DataFrame:
+    """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...)."""
+    eps = make_episodes(demos, episodes_per_task, seed, split_of)
+    rows, stats = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs,
+                               progress=progress)
+    df = pd.DataFrame(rows)
+    df.attrs["stats"] = stats
+    return df
+
+
+def evaluate_stagewise(spec, demos: Mapping[str, Sequence[StoredDemo]],
+                       episodes_per_stage: int, seed: int, *, workers: int = 1,
+                       batch_envs: int = 16, max_stage: int | None = None,
+                       record: bool = False) -> pd.DataFrame:
+    """Appendix B.5: for every task and stage ``k+1`` (``k`` stackings pre-built), run one stage
+    from ``episodes_per_stage`` configurations; ``success`` = that stage completed."""
+    eps = make_episodes(demos, episodes_per_stage, seed, start_stages="all", one_stage=True)
+    if max_stage is not None:
+        eps = [e for e in eps if e["stage"] <= max_stage]
+    rows, stats = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=record)
+    df = pd.DataFrame(rows)
+    df.attrs["stats"] = stats
+    return df
+
+
+def success_table(df: pd.DataFrame, by: Sequence[str] = ("split", "stages")) -> pd.DataFrame:
+    """Success per group: rate, 95% Wilson interval, episode count (osil.stats.Rate)."""
+    rows = []
+    for key, g in df.groupby(list(by)):
+        key = key if isinstance(key, tuple) else (key,)
+        rows.append({**dict(zip(by, key)), **Rate(int(g["success"].sum()), len(g)).as_dict()})
+    return pd.DataFrame(rows).set_index(list(by))
+
+
+def outcome_breakdown(df: pd.DataFrame, by: str = "stages") -> pd.DataFrame:
+    """Percent of episodes per outcome class (appendix B.4, Tables 7-11)."""
+    from osil.stacking.dataset import breakdown_by
+
+    return breakdown_by(df, by)
+
+
+# ------------------------------------------------------------------------------ learning curves
+
+class StagewiseCallback(Callback):
+    """Every ``every`` epochs, stage-wise success (B.5) on training tasks and demonstrations,
+    added to the epoch's row as ``stage{s}_success`` and ``stagewise_success`` (all stages).
+
+    ``on_rollouts(rows)``, if given, receives the recorded episodes (DAgger uses them: the
+    paper annotates these trajectories and adds them to the training set).
+    """
+
+    def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], every: int,
+                 episodes_per_stage: int, seed: int, *, copies: int = 10, workers: int = 1,
+                 batch_envs: int = 16, max_stage: int | None = None, on_rollouts=None):
+        self.demos, self.every, self.episodes = demos, max(1, every), episodes_per_stage
+        self.seed, self.copies, self.workers = seed, copies, workers
+        self.batch_envs, self.max_stage = batch_envs, max_stage
+        self.on_rollouts = on_rollouts
+
+    def on_epoch_end(self, trainer, row: dict) -> None:
+        if row["epoch"] % self.every:
+            return
+        spec = NetSpec.from_net(trainer.model, self.copies, seed_for(self.seed, row["epoch"]))
+        df = evaluate_stagewise(spec, self.demos, self.episodes,
+                                seed_for(self.seed, "stagewise", row["epoch"]),
+                                workers=self.workers, batch_envs=self.batch_envs,
+                                max_stage=self.max_stage, record=self.on_rollouts is not None)
+        trainer.model.train()
+        for stage, g in df.groupby("stage"):
+            row[f"stage{stage}_success"] = float(g["success"].mean())
+            row[f"stage{stage}_episodes"] = len(g)
+        row["stagewise_success"] = float(df["success"].mean())
+        if self.on_rollouts is not None:
+            self.on_rollouts(df.to_dict("records"))
+
+
+def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
+    """Long table (iteration, stage, success) from a history with ``stage{s}_success``."""
+    cols = [c for c in history.columns if c.startswith("stage") and c.endswith("_success")
+            and c != "stagewise_success"]
+    rows = []
+    for _, r in history.iterrows():
+        for c in cols:
+            if pd.notna(r.get(c)):
+                rows.append({"iteration": r["iteration"], "stage": int(c[5:-8]),
+                             "success": r[c]})
+    return pd.DataFrame(rows, columns=["iteration", "stage", "success"])
+
+
+__all__ = [
+    "NetSpec", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
+    "evaluate_stagewise", "make_episodes", "outcome_breakdown", "run_episodes", "run_lockstep",
+    "stagewise_curves", "success_table",
+]

@@ -1,0 +1,346 @@
+"""Block stacking end to end (what notebook 03 calls): train the BC / DAgger / Snapshot /
+Final-state policies, evaluate them and the scripted Demo policy, compare with the paper.
+
+Methods (section 5): ``bc`` = full demonstration (temporal dropout), behavioural cloning;
+``dagger`` = full, DAgger; ``snapshot`` = stage-end frames, DAgger; ``final_state`` = last frame,
+DAgger. Every DAgger variant starts from BC pre-training with its own conditioning (``round 0``;
+``bc`` and ``dagger`` share it), then runs ``dagger_rounds`` rounds.
+
+Caching: checkpoints live in ``cache_dir()/stacking/policies/<hash>/`` where the hash covers the
+training-relevant config fields and the data config; ``<conditioning>_round<r>.pt`` is a
+:class:`osil.train.Trainer` checkpoint (resumes exactly), ``<conditioning>_round<r>_rollouts.pkl``
+the labelled DAgger rollouts of round r. Evaluation results are cached beside them. A checkpoint
+of another architecture or variant is refused with :class:`osil.train.CheckpointError`.
+"""
+
+from __future__ import annotations
+
+import pickle
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from osil import reference
+from osil.config import StackingConfig, config_dict, config_hash, load_config
+from osil.io import atomic_write_bytes, cache_dir
+from osil.stacking import dagger as DG
+from osil.stacking import evaluation as EV
+from osil.stacking.dataset import layouts_for, load_dataset, seed_for, task_name
+from osil.stacking.network import StackingNetConfig, StackingPolicyNet
+from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+from osil.train import Trainer, load_checkpoint
+
+FAMILY = "stacking"
+METHODS = {
+    "bc": {"conditioning": "full", "dagger": False},
+    "dagger": {"conditioning": "full", "dagger": True},
+    "snapshot": {"conditioning": "snapshot", "dagger": True},
+    "final_state": {"conditioning": "final_state", "dagger": True},
+}
+PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot",
+          "final_state": "Final state"}
+_TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
+                 "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
+                 "dagger_iterations", "iterations_per_epoch", "stagewise_every_epochs",
+                 "stagewise_episodes", "ensemble", "seed")
+
+
+# ------------------------------------------------------------------------------ data
+
+@dataclass
+class StackingData:
+    train: dict  # {task: [Demo]} training demonstrations (training layouts)
+    heldout: dict  # {task: [Demo]} held-out demonstrations (training and test layouts)
+    split_of: dict  # task -> "train" | "test"
+    data_config: object
+
+
+def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
+    dcfg = load_config("stacking_data", cfg.data_scale)
+    lays = layouts_for(dcfg)
+    split_of = {task_name(lay): "train" for lay in lays["train"]}
+    split_of.update({task_name(lay): "test" for lay in lays["test"]})
+    return StackingData(load_dataset(dcfg, "train", progress), load_dataset(dcfg, "heldout",
+                        progress), split_of, dcfg)
+
+
+# ------------------------------------------------------------------------------ training
+
+def net_config(cfg: StackingConfig, method: str) -> StackingNetConfig:
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}: choose one of {list(METHODS)}")
+    return StackingNetConfig(
+        D=cfg.D, heads=cfg.heads, nbr_heads=cfg.heads, hidden=tuple(cfg.hidden),
+        action_head=cfg.action_head, bins=tuple(cfg.bins), dropout_p=cfg.dropout_p,
+        conditioning=METHODS[method]["conditioning"],
+    )
+
+
+def run_dir(cfg: StackingConfig) -> Path:
+    dcfg = load_config("stacking_data", cfg.data_scale)
+    key = {"train": {k: config_dict(cfg)[k] for k in _TRAIN_FIELDS},
+           "data": {k: v for k, v in config_dict(dcfg).items() if k != "workers"}}
+    path = cache_dir() / FAMILY / "policies" / config_hash(key)
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def model_meta(cfg: StackingConfig, method: str, round_: int) -> dict:
+    nc = net_config(cfg, method)
+    return {"architecture": "StackingPolicyNet", "conditioning": nc.conditioning,
+            "net_config": config_dict(nc), "round": round_}
+
+
+def checkpoint_path(cfg: StackingConfig, method: str, round_: int) -> Path:
+    return run_dir(cfg) / f"{METHODS[method]['conditioning']}_round{round_}.pt"
+
+
+def rounds_of(cfg: StackingConfig, method: str) -> int:
+    return cfg.dagger_rounds if METHODS[method]["dagger"] else 0
+
+
+@dataclass
+class TrainResult:
+    method: str
+    net: StackingPolicyNet
+    history: pd.DataFrame  # all rounds, ``iteration`` cumulative, column ``round``
+    dagger_rows: list = field(default_factory=list)  # rollout outcomes per round
+    train_seconds: float = 0.0
+
+
+def _load_pickle(path: Path):
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
+def train_method(
+    cfg: StackingConfig,
+    method: str,
+    data: StackingData | None = None,
+    callbacks_for: Callable[[str, int], Sequence] | None = None,
+    progress: bool = True,
+) -> TrainResult:
+    """Train (or resume, or load) ``method``: BC pre-training, then its DAgger rounds."""
+    torch.set_num_threads(cfg.torch_threads)
+    data = data or load_data(cfg, progress)
+    nc = net_config(cfg, method)
+    cond = nc.conditioning
+    extra: dict = {}
+    histories, dagger_rows = [], []
+    offset, seconds = 0, 0.0
+    prev_payload = None
+    net = None
+    for r in range(rounds_of(cfg, method) + 1):
+        if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
+            rpath = run_dir(cfg) / f"{cond}_round{r}_rollouts.pkl"
+            if rpath.exists():
+                new, rows = _load_pickle(rpath)
+            else:
+                new, rows = DG.collect_rollouts(
+                    net, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
+                    bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
+                    batch_envs=cfg.batch_envs)
+                atomic_write_bytes(rpath, pickle.dumps((new, rows)))
+            extra = DG.aggregate(extra, new)
+            dagger_rows.append(pd.DataFrame(rows).assign(round=r))
+        sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra)
+        seed = seed_for(cfg.seed, cond, "round", r)
+        if net is None:
+            net = build_net(nc, data.train, seed, cfg.batch_tasks, cfg.pairs_per_demo)
+        path = checkpoint_path(cfg, method, r)
+        iterations = cfg.bc_iterations if r == 0 else cfg.dagger_iterations
+        cbs = list(callbacks_for(method, r)) if callbacks_for else []
+        if cfg.stagewise_every_epochs and (method != "bc" or r == 0):
+            cbs.append(EV.StagewiseCallback(
+                data.train, cfg.stagewise_every_epochs, cfg.stagewise_episodes,
+                seed_for(cfg.seed, cond, "stagewise", r), copies=cfg.ensemble,
+                workers=cfg.eval_workers, batch_envs=cfg.batch_envs))
+        trainer = Trainer(net, make_batch_fn(sampler), loss_fn, seed=seed,
+                          meta=model_meta(cfg, method, r), checkpoint_path=path,
+                          iterations_per_epoch=cfg.iterations_per_epoch, checkpoint_every=1,
+                          callbacks=cbs)
+        if trainer.iteration == 0 and prev_payload is not None:
+            trainer.model.load_state_dict(prev_payload["model"])  # continue from round r-1
+            trainer.optimizer.load_state_dict(prev_payload["optimizer"])
+        trainer.fit(iterations, progress=progress, desc=f"{method} r{r}")
+        prev_payload = trainer.state()
+        h = trainer.history.assign(round=r)
+        h["iteration"] = h["iteration"] + offset
+        histories.append(h)
+        offset += iterations
+        seconds += trainer.train_seconds
+        net = trainer.model
+    hist = pd.concat(histories, ignore_index=True)
+    return TrainResult(method, net.eval(), hist, dagger_rows, seconds)
+
+
+def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None
+                ) -> StackingPolicyNet:
+    """The trained policy of ``method`` (its last round's checkpoint); CheckpointError when the
+    file belongs to another architecture or variant."""
+    r = rounds_of(cfg, method)
+    path = Path(path) if path is not None else checkpoint_path(cfg, method, r)
+    payload = load_checkpoint(path, model_meta(cfg, method, r))
+    net = StackingPolicyNet(net_config(cfg, method))
+    net.load_state_dict(payload["model"])
+    return net.eval()
+
+
+# ------------------------------------------------------------------------------ evaluation
+
+def _cached(path: Path, fn):
+    if path.exists():
+        return pd.read_pickle(path)
+    df = fn()
+    atomic_write_bytes(path, pickle.dumps(df))
+    return df
+
+
+def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
+                    data: StackingData, progress: bool = True) -> pd.DataFrame:
+    """Greedy policy (``ensemble`` copies), ``eval_episodes_per_task`` episodes per task of the
+    held-out demonstrations (training and test layouts), one row per episode."""
+    spec = EV.NetSpec.from_net(net, cfg.ensemble, seed_for(cfg.seed, method, "ensemble"))
+    key = config_hash({"method": method, "episodes": cfg.eval_episodes_per_task,
+                       "state": float(sum(v.double().sum() for v in spec.state.values()))})
+    return _cached(run_dir(cfg) / f"eval_{method}_{key}.pkl", lambda: EV.evaluate(
+        spec, data.heldout, cfg.eval_episodes_per_task, seed_for(cfg.seed, "evaluation"),
+        data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
+        progress=progress).assign(method=method))
+
+
+def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
+                  ) -> pd.DataFrame:
+    """The scripted demonstrator (with the data's injected noise) on the same episodes."""
+    spec = EV.ScriptedSpec(data.data_config.noise_std)
+    key = config_hash({"method": "demo", "episodes": cfg.eval_episodes_per_task})
+    return _cached(run_dir(cfg) / f"eval_demo_{key}.pkl", lambda: EV.evaluate(
+        spec, data.heldout, cfg.eval_episodes_per_task, seed_for(cfg.seed, "evaluation"),
+        data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
+        progress=progress).assign(method="demo"))
+
+
+@dataclass
+class Results:
+    evaluations: pd.DataFrame  # one row per episode, column ``method`` (incl. "demo")
+    trained: dict  # method -> TrainResult
+
+
+def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for=None,
+        progress: bool = True) -> Results:
+    """Train every method of ``cfg.methods`` (cached), evaluate them and the Demo policy."""
+    data = load_data(cfg, progress)
+    trained, evals = {}, [evaluate_demo(cfg, data, progress)]
+    for m in methods or cfg.methods:
+        trained[m] = train_method(cfg, m, data, callbacks_for, progress)
+        evals.append(evaluate_method(cfg, m, trained[m].net, data, progress))
+    return Results(pd.concat(evals, ignore_index=True), trained)
+
+
+# ------------------------------------------------------------------------------ tables
+
+def success_by_stages(evals: pd.DataFrame, split: str) -> pd.DataFrame:
+    """Success (%) per number of stages (rows) and method (columns) for ``split``."""
+    df = evals[evals["split"] == split]
+    if df.empty:
+        return pd.DataFrame()
+    t = EV.success_table(df, by=("stages", "method"))
+    return (100 * t["success"]).unstack("method")
+
+
+def rates_long(evals: pd.DataFrame) -> pd.DataFrame:
+    """split x stages x method: success, 95% interval, episodes."""
+    return EV.success_table(evals, by=("split", "stages", "method")).reset_index()
+
+
+def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
+    """Our success (%) with episode count beside the paper's (Table 3: train, Table 4: test)."""
+    paper = reference.TABLE_3 if split == "train" else reference.TABLE_4
+    t = EV.success_table(evals[evals["split"] == split], by=("stages", "method"))
+    cols = {}
+    for m in [c for c in paper.columns if c in set(evals["method"])]:
+        if m in t.index.get_level_values("method"):
+            sub = t.xs(m, level="method")
+            cols[f"{m} ours"] = 100 * sub["success"]
+            cols[f"{m} n"] = sub["episodes"]
+        cols[f"{m} paper"] = paper[m]
+    out = pd.DataFrame(cols).rename_axis("stages")
+    ours = sorted(set(t.index.get_level_values("stages")))
+    return out.loc[[s for s in out.index if s in ours]]  # the stage counts we evaluated
+
+
+def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
+    """Outcome classes (%) by stages for ``method`` beside the paper's Tables 7-11."""
+    ours = EV.outcome_breakdown(evals[evals["method"] == method])
+    paper = reference.BREAKDOWN_TABLES[method]
+    ours = ours.rename(columns={c: f"{c} ours" for c in ours.columns if c != "episodes"})
+    return ours.join(paper.add_suffix(" paper"), how="left")
+
+
+__all__ = [
+    "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "beside_paper",
+    "breakdown_beside_paper", "checkpoint_path", "evaluate_demo", "evaluate_method",
+    "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
+    "success_by_stages", "train_method",
+]
+
+
+# ------------------------------------------------------------------------------ figures
+
+def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool = True):
+    """Figure 3 (a)/(b): success by number of stages, one bar per method (Demo first), with
+    95% intervals; the paper's values as black ticks when ``paper``."""
+    import matplotlib.pyplot as plt
+
+    ax = ax or plt.subplots(figsize=(7, 3.5))[1]
+    t = rates_long(evals)
+    t = t[t["split"] == split]
+    order = [m for m in ["demo", "dagger", "bc", "snapshot", "final_state"]
+             if m in set(t["method"])]
+    stages = sorted(t["stages"].unique())
+    ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
+    width = 0.8 / max(1, len(order))
+    for i, m in enumerate(order):
+        sub = t[t["method"] == m].set_index("stages").reindex(stages)
+        x = np.arange(len(stages)) + (i - (len(order) - 1) / 2) * width
+        y = 100 * sub["success"].to_numpy()
+        err = np.vstack([y - 100 * sub["ci_low"].to_numpy(), 100 * sub["ci_high"].to_numpy() - y])
+        ax.bar(x, y, width, yerr=err, capsize=2, label=PRETTY[m],
+               color=plt.cm.viridis(i / max(1, len(order) - 1)))
+        if paper and m in ref.columns:
+            py = [ref[m].get(s, np.nan) for s in stages]
+            ax.scatter(x, py, marker="_", color="k", s=80, zorder=3,
+                       label="paper" if i == 0 else None)
+    ax.set_xticks(np.arange(len(stages)), [str(s) for s in stages])
+    ax.set_xlabel("number of stages")
+    ax.set_ylabel("success rate (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"{'training' if split == 'train' else 'test'} tasks")
+    ax.legend(fontsize=7, ncol=2)
+    return ax
+
+
+def plot_stagewise_curves(trained: dict, axes=None):
+    """Figure 7: stage-wise success (appendix B.5) against training iterations, one panel per
+    method, one line per stage."""
+    import matplotlib.pyplot as plt
+
+    methods = list(trained)
+    if axes is None:
+        _, axes = plt.subplots(1, len(methods), figsize=(3.2 * len(methods), 2.8),
+                               squeeze=False, sharey=True)
+        axes = axes[0]
+    for ax, m in zip(axes, methods):
+        curves = EV.stagewise_curves(trained[m].history)
+        for stage, g in curves.groupby("stage"):
+            ax.plot(g["iteration"], 100 * g["success"], marker="o", ms=3, label=f"stage {stage}")
+        ax.set_title(PRETTY[m])
+        ax.set_xlabel("iteration")
+        ax.set_ylim(-5, 105)
+        ax.legend(fontsize=7)
+    axes[0].set_ylabel("stage success (%)")
+    return axes

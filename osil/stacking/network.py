@@ -1,0 +1,750 @@
+"""Block-stacking policy network of One-Shot Imitation Learning (Duan et al. 2017, section 4 and
+Appendix B.1, Modules 1-3): demonstration network -> context network -> manipulation network.
+
+Interface
+---------
+Demonstration (:class:`Demo`), ``B`` demonstrations padded to ``T`` steps and ``N`` blocks:
+
+    blocks      (B, T, N, 3) float  each block's (x, y, z) relative to the gripper, in label
+                                    order (block slot i = label i)
+    robot       (B, T, 2)    float  gripper state
+    mask        (B, T)       bool   real time steps (left aligned: real steps first)
+    block_mask  (B, N)       bool   real blocks (a batch mixes block counts: pad + mask)
+
+Current observation (:class:`Observation`), ``B_obs`` states over the same ``N`` block slots
+(block i in the observation is block i of its demonstration; the block mask comes from it):
+
+    blocks      (B_obs, N, 3)
+    robot       (B_obs, 2)
+
+``demo_index (B_obs,)`` long: the demonstration (embedding row) of each observation, so one
+demonstration embedding serves many observations (e.g. 64 observations over 8 demonstrations);
+``None`` means ``B_obs == B`` and observation b uses demonstration b.
+
+Action ``(B_obs, 4)`` = (dx, dy, dz, grip). Output of :meth:`StackingPolicyNet.forward`:
+
+    "discrete"    logits (B_obs, 4, max(bins)); bins past a dimension's own count are -1e9
+    "continuous"  mean   (B_obs, 4)
+
+Use
+---
+    net = StackingPolicyNet(StackingNetConfig())
+    data_dependent_init(net, demo, obs, demo_index)            # weight-norm init, one batch
+    out = net(demo, obs, demo_index, generator=g)              # temporal dropout inside
+    net.loss(out, target_actions).backward()
+    emb = net.embed_demo(demo, generator=g, copies=10)         # cache once per demonstration
+    action = net.act(emb, obs)                                 # (B_obs, 4), 10-way ensemble
+    net.attention_maps()                                       # name -> weights of last pass
+
+Frame selection (``config.conditioning``): ``"full"`` = temporal dropout (:func:`downsample`, also
+at test time: the network is trained on ~T/20 steps), ``"final_state"`` = last real frame only,
+``"snapshot"`` = the frames given as ``stage_ends`` (the last frame of each stage).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from osil.nn.attention import SoftAttention, soft_attention
+from osil.nn.weightnorm import WNConv1d, WNLinear
+
+_NEG = -1e9  # logit of a bin a dimension does not have
+
+
+# ----------------------------------------------------------------------------------------------
+# config
+
+
+@dataclass
+class StackingNetConfig:
+    D: int = 64
+    """per-block embedding size D of the demonstration and context networks"""
+    heads: int = 2
+    """H: query heads of the context network's temporal, spatial and final attention"""
+    nbr_heads: int = 2
+    """query heads of the neighbourhood attention in the demonstration network"""
+    separate_head_queries: bool = False
+    """False (as Modules 1-2): a query layer outputs one D-vector shared by the H heads, which
+    differ by their own scoring vector v; True: it outputs H*D, one query per head"""
+    t_lstm: int = 4
+    """steps of the context LSTM (untied weights: own cell and attention layers per step)"""
+    dilations: tuple[int, ...] = (1, 2, 4, 8)
+    """dilations of the residual blocks of the demonstration network (one block each)"""
+    conv_kernel: int = 2
+    """kernel size of the temporal convolutions (1 = the plain Linear of section 4.1)"""
+    conv_padding: Literal["causal", "same"] = "causal"
+    """temporal convolution padding: "causal" (WaveNet: step t sees t-dilation and t) or "same"
+    (PyTorch's split: kernel 2 sees t - dilation//2 and t + dilation - dilation//2)"""
+    dropout_p: float = 0.95
+    """temporal dropout: share of demonstration steps thrown away (ceil(T(1-p)) kept)"""
+    conditioning: Literal["full", "final_state", "snapshot"] = "full"
+    """what the policy sees of a demonstration: all of it (temporal dropout), its last frame, or
+    the last frame of each stage (``stage_ends``)"""
+    action_head: Literal["discrete", "continuous"] = "discrete"
+    """"discrete": per-dimension bins + cross-entropy; "continuous": mean + l2"""
+    action_dim: int = 4
+    """(dx, dy, dz, grip)"""
+    bins: tuple[int, ...] = (11, 11, 11, 2)
+    """bins per action dimension (discrete head), evenly spaced over [action_low, action_high]"""
+    action_low: tuple[float, ...] = (-1.0, -1.0, -1.0, -1.0)
+    """lowest bin centre per action dimension"""
+    action_high: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)
+    """highest bin centre per action dimension"""
+    hidden: tuple[int, ...] = (256, 256)
+    """manipulation network MLP widths (Module 3)"""
+    robot_dim: int = 2
+    """gripper state size"""
+
+    def __post_init__(self):
+        if self.conditioning not in ("full", "final_state", "snapshot"):
+            raise ValueError(f"unknown conditioning {self.conditioning!r}")
+        if self.action_head not in ("discrete", "continuous"):
+            raise ValueError(f"unknown action_head {self.action_head!r}")
+        if self.conv_padding not in ("causal", "same"):
+            raise ValueError(f"unknown conv_padding {self.conv_padding!r}")
+        if not 0.0 <= self.dropout_p < 1.0:
+            raise ValueError(f"dropout_p must be in [0, 1), got {self.dropout_p}")
+        for name in ("bins", "action_low", "action_high"):
+            if len(getattr(self, name)) != self.action_dim:
+                raise ValueError(f"{name} needs {self.action_dim} entries")
+        if min(self.bins) < 2:
+            raise ValueError("every action dimension needs at least 2 bins")
+
+    @property
+    def context_dim(self) -> int:
+        """size of the context embedding: robot state + 2 queries x H heads x xyz = 2 + 6H"""
+        return self.robot_dim + 2 * self.heads * 3
+
+
+# ----------------------------------------------------------------------------------------------
+# data
+
+
+@dataclass
+class Demo:
+    """A padded batch of demonstrations (see module docstring); masks default to all real."""
+
+    blocks: Tensor  # (B, T, N, 3)
+    robot: Tensor  # (B, T, 2)
+    mask: Tensor | None = None  # (B, T) bool
+    block_mask: Tensor | None = None  # (B, N) bool
+
+    def __post_init__(self):
+        B, T, N, _ = self.blocks.shape
+        dev = self.blocks.device
+        if self.mask is None:
+            self.mask = torch.ones(B, T, dtype=torch.bool, device=dev)  # (B, T)
+        if self.block_mask is None:
+            self.block_mask = torch.ones(B, N, dtype=torch.bool, device=dev)  # (B, N)
+
+    def repeat(self, copies: int) -> Demo:
+        """``copies`` stacked copies, copy-major: row ``k*B + b`` is demonstration b."""
+        return Demo(
+            self.blocks.repeat(copies, 1, 1, 1),
+            self.robot.repeat(copies, 1, 1),
+            self.mask.repeat(copies, 1),
+            self.block_mask.repeat(copies, 1),
+        )
+
+
+@dataclass
+class Observation:
+    """Current states over the block slots of their demonstrations (see module docstring)."""
+
+    blocks: Tensor  # (B_obs, N, 3)
+    robot: Tensor  # (B_obs, 2)
+
+    def repeat(self, copies: int) -> Observation:
+        return Observation(self.blocks.repeat(copies, 1, 1), self.robot.repeat(copies, 1))
+
+
+@dataclass
+class DemoEmbedding:
+    """Output of the demonstration network, cacheable: acting needs only context + manipulation.
+
+    ``copies`` > 1: an ensemble of downsampled copies, copy-major (row ``k*B + b``).
+    """
+
+    h: Tensor  # (copies*B, T', N, D)
+    time_mask: Tensor  # (copies*B, T') bool
+    block_mask: Tensor  # (copies*B, N) bool
+    copies: int = 1
+
+    @property
+    def num_demos(self) -> int:
+        return self.h.shape[0] // self.copies
+
+    def detach(self) -> DemoEmbedding:
+        return DemoEmbedding(self.h.detach(), self.time_mask, self.block_mask, self.copies)
+
+
+# ----------------------------------------------------------------------------------------------
+# frame selection: temporal dropout, final state, snapshot
+
+
+def select_frames(demo: Demo, frames: Tensor, frame_mask: Tensor | None = None) -> Demo:
+    """Demo made of the given frames, in the given order.
+
+    Args:
+        frames: ``(B, S)`` long time indices into ``demo``; entries where ``frame_mask`` is False
+            are padding (any value). Real entries must come first in each row and be real steps.
+        frame_mask: ``(B, S)`` bool, ``None`` = all real.
+    """
+    B, T, N, C = demo.blocks.shape
+    if frame_mask is None:
+        frame_mask = torch.ones_like(frames, dtype=torch.bool)  # (B, S)
+    idx = frames.clamp(0, T - 1)  # (B, S)
+    if not bool((demo.mask.gather(1, idx) | ~frame_mask).all()):
+        raise ValueError("select_frames: a selected frame is a padded time step")
+    S = idx.shape[1]
+    blocks = demo.blocks.gather(1, idx[:, :, None, None].expand(B, S, N, C))  # (B, S, N, 3)
+    robot = demo.robot.gather(1, idx[:, :, None].expand(B, S, demo.robot.shape[-1]))  # (B, S, 2)
+    return Demo(blocks, robot, frame_mask.clone(), demo.block_mask.clone())
+
+
+def temporal_dropout_frames(
+    mask: Tensor, p: float, generator: torch.Generator | None = None, copies: int = 1
+) -> tuple[Tensor, Tensor]:
+    """Frames kept by temporal dropout: per row, ``ceil(L(1-p))`` (>= 1) of its ``L`` real steps,
+    drawn uniformly without replacement and returned in time order.
+
+    Args:
+        mask: ``(B, T)`` bool real steps. ``copies``: independent draws, copy-major rows.
+        generator: source of randomness (its device is used for the draw).
+    Returns:
+        ``frames (copies*B, S)`` long and ``frame_mask (copies*B, S)`` bool, ``S`` = max kept.
+    """
+    B, T = mask.shape
+    dev = mask.device
+    lengths = mask.sum(1)  # (B,)
+    # the small slack keeps e.g. 1000 * 0.05 from rounding up to 51
+    keep = torch.ceil(lengths.double() * (1.0 - p) - 1e-9).long().clamp(min=1)  # (B,)
+    keep = torch.minimum(keep, lengths.clamp(min=1)).repeat(copies)  # (K*B,)
+    real = mask.repeat(copies, 1)  # (K*B, T)
+    gen_dev = generator.device if generator is not None else dev
+    scores = torch.rand(copies * B, T, generator=generator, device=gen_dev).to(dev)  # (K*B, T)
+    scores = scores.masked_fill(~real, 2.0)  # padded steps rank last
+    rank = scores.argsort(1).argsort(1)  # (K*B, T) rank of each step among its row
+    chosen = rank < keep[:, None]  # (K*B, T)
+    pos = torch.arange(T, device=dev).expand(copies * B, T)  # (K*B, T)
+    S = int(keep.max())
+    frames = torch.where(chosen, pos, pos + T).argsort(1)[:, :S]  # (K*B, S) chosen, in order
+    frame_mask = torch.arange(S, device=dev)[None, :] < keep[:, None]  # (K*B, S)
+    return frames, frame_mask
+
+
+def downsample(
+    demo: Demo, p: float, generator: torch.Generator | None = None, copies: int = 1
+) -> Demo:
+    """Temporal dropout (section 4.1): ``copies`` independently downsampled copies of ``demo``
+    (copy-major rows ``k*B + b``), each keeping ``ceil(L(1-p))`` steps in order."""
+    frames, frame_mask = temporal_dropout_frames(demo.mask, p, generator, copies)
+    return select_frames(demo.repeat(copies), frames, frame_mask)
+
+
+def final_state(demo: Demo) -> Demo:
+    """The last real frame of each demonstration (the "final state" conditioning)."""
+    T = demo.mask.shape[1]
+    pos = torch.arange(T, device=demo.mask.device)  # (T,)
+    last = torch.where(demo.mask, pos, -1).max(1).values  # (B,)
+    return select_frames(demo, last[:, None])
+
+
+def stage_end_frames(
+    stage_ends: Sequence[Sequence[int]] | Tensor, device: torch.device | str | None = None
+) -> tuple[Tensor, Tensor]:
+    """``stage_ends`` per demonstration (ragged lists, or ``(B, S)`` long padded with -1) ->
+    ``frames (B, S)`` long and ``frame_mask (B, S)`` bool."""
+    if isinstance(stage_ends, Tensor):
+        frames = stage_ends.long().to(device)  # (B, S)
+    else:
+        S = max(len(s) for s in stage_ends)
+        frames = torch.full((len(stage_ends), S), -1, dtype=torch.long)  # (B, S)
+        for b, s in enumerate(stage_ends):
+            frames[b, : len(s)] = torch.as_tensor(list(s), dtype=torch.long)
+        frames = frames.to(device)
+    frame_mask = frames >= 0  # (B, S)
+    if not bool(frame_mask[:, 0].all()):
+        raise ValueError("every demonstration needs at least one stage end")
+    if not bool((frame_mask[:, :-1] | ~frame_mask[:, 1:]).all()):
+        raise ValueError("stage_ends padding (-1) must come after the real entries")
+    return frames, frame_mask
+
+
+def snapshot(demo: Demo, stage_ends: Sequence[Sequence[int]] | Tensor) -> Demo:
+    """The "snapshot" conditioning: the given stage-end frames (last frame of each stage)."""
+    frames, frame_mask = stage_end_frames(stage_ends, demo.mask.device)
+    return select_frames(demo, frames, frame_mask)
+
+
+# ----------------------------------------------------------------------------------------------
+# building blocks
+
+
+def _heads(q: Tensor, heads: int, dim: int) -> Tensor:
+    """Query layer output ``(..., D)`` (shared by the heads) or ``(..., H*D)`` ->
+    ``(..., H, D)``."""
+    if q.shape[-1] == dim:
+        return q.unsqueeze(-2).expand(*q.shape[:-1], heads, dim)  # (..., H, D)
+    return q.unflatten(-1, (heads, dim))  # (..., H, D)
+
+
+def _shared_query_attention(
+    attn: SoftAttention, q: Tensor, context: Tensor, memory: Tensor, mask: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """:func:`soft_attention` for one query shared by the ``H`` heads (they differ only by their
+    scoring vector ``v``): ``tanh(q + c_j)`` is computed once instead of once per head and
+    scored with one matmul (same values; 2-3x faster than the expanded per-head form).
+
+    q ``(..., D)``, context ``(..., N, D)``, memory ``(..., N, M)``, mask ``(..., N)`` (all
+    broadcastable) -> output ``(..., H, M)``, weights ``(..., H, N)``.
+    """
+    hidden = torch.tanh(q.unsqueeze(-2) + context)  # (..., N, D)
+    logits = (hidden @ attn.v.t()).transpose(-1, -2)  # (..., H, N)
+    if mask is not None:
+        logits = logits.masked_fill(~mask.unsqueeze(-2), _NEG)
+    weights = torch.softmax(logits, dim=-1)  # (..., H, N)
+    attn.last_weights = weights.detach()
+    return weights @ memory, weights  # (..., H, M), (..., H, N)
+
+
+class TemporalConv(nn.Module):
+    """:class:`WNConv1d` over the time axis of each block: ``(B, T, N, C) -> (B, T, N, C_out)``;
+    ``forward(x, mask (B, T, N))``: masked steps read as zero padding."""
+
+    def __init__(self, c_in: int, c_out: int, kernel: int, dilation: int, padding: str):
+        super().__init__()
+        self.conv = WNConv1d(c_in, c_out, kernel, dilation=dilation, padding=padding)
+
+    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
+        B, T, N, C = x.shape
+        y = x.permute(0, 2, 3, 1).reshape(B * N, C, T)  # (B*N, C, T)
+        m = mask.permute(0, 2, 1).reshape(B * N, T)  # (B*N, T)
+        y = self.conv(y, mask=m)  # (B*N, C_out, T)
+        return y.reshape(B, N, -1, T).permute(0, 3, 1, 2)  # (B, T, N, C_out)
+
+
+class NeighbourhoodAttention(nn.Module):
+    """Section 4.1: per block i, ``q_i = Linear(h_i)``, ``c_i = Linear(h_i)``,
+    ``result_i = SoftAttn(q_i, {c_j}, {(xyz_j, h_j)})`` over the real blocks j of the same time
+    step (i included), ``output_i = out(concat(h_i, result_i, xyz_i, s_robot))``.
+
+    ``out`` is the layer that combines them: in Module 1 the dilated temporal convolution
+    (a Linear across 2 time steps); a :class:`WNLinear` gives section 4.1's Linear literally.
+    """
+
+    def __init__(self, dim: int, heads: int, out: nn.Module, separate_queries: bool = False):
+        super().__init__()
+        self.dim, self.heads = dim, heads
+        self.query = WNLinear(dim, dim * heads if separate_queries else dim)
+        self.context = WNLinear(dim, dim)
+        self.attn = SoftAttention(dim, heads)
+        self.out = out
+
+    def forward(
+        self, h: Tensor, xyz: Tensor, robot: Tensor, time_mask: Tensor, block_mask: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """h (B, T, N, D), xyz (B, T, N, 3), robot (B, T, N, 2), time_mask (B, T),
+        block_mask (B, N) -> output (B, T, N, D_out), weights (B, T, N, H, N)."""
+        valid = time_mask[:, :, None] & block_mask[:, None, :]  # (B, T, N)
+        q = self.query(h, mask=valid)  # (B, T, N, D) shared by the heads, or (B, T, N, H*D)
+        c = self.context(h, mask=valid)  # (B, T, N, D)
+        mem = torch.cat([xyz, h], dim=-1)  # (B, T, N, 3+D)
+        if q.shape[-1] == self.dim:
+            result, w = _shared_query_attention(
+                self.attn, q, c.unsqueeze(2), mem.unsqueeze(2), block_mask[:, None, None, :]
+            )  # (B, T, N, H, 3+D), (B, T, N, H, N)
+        else:
+            result, w = self.attn(
+                _heads(q, self.heads, self.dim), c.unsqueeze(2), mem.unsqueeze(2),
+                block_mask[:, None, None, :],
+            )  # (B, T, N, H, 3+D), (B, T, N, H, N)
+        x = torch.cat([h, result.flatten(-2), xyz, robot], dim=-1)  # (B, T, N, D+H(3+D)+3+2)
+        return self.out(x, valid), w
+
+
+class WNLSTMCell(nn.Module):
+    """LSTM cell whose gates are one weight-normalised dense layer on ``concat(x, h)``."""
+
+    def __init__(self, input_size: int, hidden_size: int):
+        super().__init__()
+        self.gates = WNLinear(input_size + hidden_size, 4 * hidden_size)
+
+    def forward(self, x: Tensor, state: tuple[Tensor, Tensor], mask: Tensor | None = None):
+        h, c = state  # (..., D), (..., D)
+        i, f, g, o = self.gates(torch.cat([x, h], -1), mask=mask).chunk(4, -1)  # 4 x (..., D)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)  # (..., D)
+        h = torch.sigmoid(o) * torch.tanh(c)  # (..., D)
+        return h, (h, c)
+
+
+# ----------------------------------------------------------------------------------------------
+# Module 1: demonstration network
+
+
+class DemonstrationNetwork(nn.Module):
+    """Module 1: 1x1 projection, then per dilation a residual block
+    ``h += ReLU(TemporalConv(concat(h', NbrAttn(h'), block_state, robot_state)))`` with
+    ``h' = ReLU(h)``.
+    """
+
+    def __init__(self, cfg: StackingNetConfig):
+        super().__init__()
+        D, Hn = cfg.D, cfg.nbr_heads
+        self.proj = WNLinear(3, D)  # the 1x1 convolution over block states
+        conv_in = D + Hn * (3 + D) + 3 + cfg.robot_dim
+        self.blocks = nn.ModuleList(
+            NeighbourhoodAttention(
+                D,
+                Hn,
+                TemporalConv(conv_in, D, cfg.conv_kernel, a, cfg.conv_padding),
+                cfg.separate_head_queries,
+            )
+            for a in cfg.dilations
+        )
+
+    def forward(self, demo: Demo) -> tuple[Tensor, list[Tensor]]:
+        """-> embedding (B, T, N, D), neighbourhood weights per block [(B, T, N, H, N)]."""
+        xyz = demo.blocks  # (B, T, N, 3)
+        B, T, N, _ = xyz.shape
+        robot = demo.robot[:, :, None, :].expand(B, T, N, demo.robot.shape[-1])  # (B, T, N, 2)
+        valid = demo.mask[:, :, None] & demo.block_mask[:, None, :]  # (B, T, N)
+        h = self.proj(xyz, mask=valid)  # (B, T, N, D)
+        weights = []
+        for block in self.blocks:
+            hr = F.relu(h)  # (B, T, N, D)
+            out, w = block(hr, xyz, robot, demo.mask, demo.block_mask)  # (B, T, N, D), (.., H, N)
+            h = h + F.relu(out)  # (B, T, N, D)
+            weights.append(w)
+        return h, weights
+
+
+# ----------------------------------------------------------------------------------------------
+# Module 2: context network
+
+
+class ContextNetwork(nn.Module):
+    """Module 2: ``t_lstm`` steps of [temporal attention over the demonstration embedding,
+    spatial attention over the current blocks, one LSTM step (per block, own weights per step)],
+    then attention with 2 fixed learned queries over the current block positions."""
+
+    def __init__(self, cfg: StackingNetConfig):
+        super().__init__()
+        D, H, L = cfg.D, cfg.heads, cfg.t_lstm
+        self.D, self.H, self.L = D, H, L
+        self.separate = cfg.separate_head_queries
+        qd = H * D if cfg.separate_head_queries else D
+        self.temporal_query = nn.ModuleList(WNLinear(D, qd) for _ in range(L))
+        self.temporal_attn = nn.ModuleList(SoftAttention(D, H) for _ in range(L))
+        self.spatial_context = nn.ModuleList(WNLinear(D + H * D, D) for _ in range(L))
+        self.spatial_query = nn.ModuleList(WNLinear(D + H * D, qd) for _ in range(L))
+        self.spatial_attn = nn.ModuleList(SoftAttention(D, H) for _ in range(L))
+        lstm_in = cfg.robot_dim + 3 + H * (H * D + 3) + H * D
+        self.cells = nn.ModuleList(WNLSTMCell(lstm_in, D) for _ in range(L))
+        self.final_query = nn.Parameter(torch.randn(2, H if cfg.separate_head_queries else 1, D))
+        self.final_attn = SoftAttention(D, H)
+
+    def temporal_attention(self, step: int, q: Tensor, hd: Tensor, elem_mask: Tensor) -> Tensor:
+        """Weights over demonstration steps, shared by all blocks.
+
+        Logit of (time t, block j) for head k: ``v_k . tanh(q_j + h_in[t, j])`` (current block j
+        queries demonstration block j); softmax over all real (t, j); summed over j.
+        q (B, N, H, D), hd (B, T, N, D), elem_mask (B, T*N) -> (B, H, T).
+        """
+        B, T, N, D = hd.shape
+        v = self.temporal_attn[step].v  # (H, D)
+        if not self.separate:  # one shared query: tanh once, all heads in one matmul
+            hidden = torch.tanh(q[:, None, :, 0] + hd).reshape(B, T * N, D)  # (B, T*N, D)
+            logits = (hidden @ v.t()).transpose(1, 2)  # (B, H, T*N)
+            logits = logits.masked_fill(~elem_mask[:, None, :], _NEG)
+            a = torch.softmax(logits, -1).view(B, self.H, T, N)  # (B, H, T, N)
+            return a.sum(-1)  # (B, H, T)
+        groups = self.H if self.separate else 1  # a shared query: all heads in one pass
+        per = self.H // groups
+        empty = hd.new_zeros(B, T * N, 0)  # (B, T*N, 0) only the weights are needed
+        ws = []
+        for k in range(groups):
+            ctx = (q[:, None, :, k * per] + hd).reshape(B, T * N, D)  # (B, T*N, D) q_j + h_tj
+            zero_q = hd.new_zeros(B, per, D)  # (B, per, D) the query is folded into ctx
+            _, a = soft_attention(
+                zero_q, ctx, empty, v[k * per : (k + 1) * per], elem_mask
+            )  # (B, per, T*N)
+            ws.append(a)
+        a = torch.cat(ws, 1).view(B, self.H, T, N)  # (B, H, T, N)
+        return a.sum(-1)  # (B, H, T)
+
+    def forward(
+        self, emb: DemoEmbedding, obs: Observation, demo_index: Tensor
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """-> context embedding (B_obs, 2 + 6H), attention weights by name."""
+        D, H = self.D, self.H
+        hd = emb.h[demo_index]  # (B, T, N, D) per observation
+        tmask = emb.time_mask[demo_index]  # (B, T)
+        bmask = emb.block_mask[demo_index]  # (B, N)
+        B, T, N, _ = hd.shape
+        block = obs.blocks  # (B, N, 3)
+        robot = obs.robot[:, None, :].expand(B, N, obs.robot.shape[-1])  # (B, N, 2)
+        elem_mask = (tmask[:, :, None] & bmask[:, None, :]).reshape(B, T * N)  # (B, T*N)
+        out = hd.new_zeros(B, N, D)  # (B, N, D) LSTM output
+        state = (out, hd.new_zeros(B, N, D))  # 2 x (B, N, D)
+        maps: dict[str, Tensor] = {}
+        for s in range(self.L):
+            x = out if s == 0 else F.relu(out)  # (B, N, D)
+            # temporal attention: every block reads the same demonstration steps
+            q = _heads(self.temporal_query[s](x, mask=bmask), H, D)  # (B, N, H, D)
+            w = self.temporal_attention(s, q, hd, elem_mask)  # (B, H, T)
+            temp = torch.einsum("bht,btnd->bnhd", w, hd)  # (B, N, H, D) block i reads block i
+            temp = temp.reshape(B, N, H * D)  # (B, N, H*D)
+            # spatial attention: each block attends over the current blocks
+            x = torch.cat([x, temp], -1)  # (B, N, D + H*D)
+            ctx = self.spatial_context[s](x, mask=bmask)  # (B, N, D)
+            q = self.spatial_query[s](x, mask=bmask)  # (B, N, D) shared, or (B, N, H*D)
+            mem = torch.cat([block, temp], -1)  # (B, N, 3 + H*D)
+            if self.separate:
+                spatial, sw = self.spatial_attn[s](
+                    _heads(q, H, D), ctx[:, None], mem[:, None], bmask[:, None]
+                )  # (B, N, H, 3+H*D), (B, N, H, N)
+            else:
+                spatial, sw = _shared_query_attention(
+                    self.spatial_attn[s], q, ctx[:, None], mem[:, None], bmask[:, None]
+                )  # (B, N, H, 3+H*D), (B, N, H, N)
+            inp = torch.cat([robot, block, spatial.flatten(-2), temp], -1)  # (B, N, 5+H(HD+3)+HD)
+            out, state = self.cells[s](inp, state, mask=bmask)  # (B, N, D)
+            maps[f"temporal/{s}"] = w.detach()
+            maps[f"spatial/{s}"] = sw.detach()
+        q = self.final_query.unsqueeze(0).expand(B, 2, H, D)  # (B, 2, H, D) fixed learned queries
+        r, fw = self.final_attn(
+            q, out[:, None], block[:, None], bmask[:, None]
+        )  # (B, 2, H, 3), (B, 2, H, N)
+        maps["final"] = fw.detach()
+        return torch.cat([obs.robot, r.flatten(1)], -1), maps  # (B, 2 + 6H)
+
+
+# ----------------------------------------------------------------------------------------------
+# Module 3 + the policy
+
+
+class ManipulationNetwork(nn.Module):
+    """Module 3: MLP (ReLU) from the context embedding to the action head's outputs."""
+
+    def __init__(self, d_in: int, hidden: Sequence[int], d_out: int):
+        super().__init__()
+        dims = [d_in, *hidden]
+        self.hidden = nn.ModuleList(WNLinear(a, b) for a, b in itertools.pairwise(dims))
+        self.head = WNLinear(dims[-1], d_out)
+
+    def forward(self, x: Tensor) -> Tensor:
+        for layer in self.hidden:
+            x = F.relu(layer(x))  # (B, hidden)
+        return self.head(x)  # (B, d_out)
+
+
+class StackingPolicyNet(nn.Module):
+    """The block-stacking policy pi(a | o, d) of section 4 (see module docstring)."""
+
+    def __init__(self, config: StackingNetConfig | None = None):
+        super().__init__()
+        self.config = cfg = config or StackingNetConfig()
+        self.demo_net = DemonstrationNetwork(cfg)
+        self.context_net = ContextNetwork(cfg)
+        A = cfg.action_dim
+        if cfg.action_head == "discrete":
+            nb = max(cfg.bins)
+            centers = torch.zeros(A, nb)  # (A, max_bins)
+            flat = []
+            for a, (n, lo, hi) in enumerate(
+                zip(cfg.bins, cfg.action_low, cfg.action_high, strict=True)
+            ):
+                centers[a, :n] = lo + (hi - lo) * torch.arange(n) / (n - 1)  # exact 0 when odd
+                flat += [a * nb + j for j in range(n)]
+            self.register_buffer("bin_centers", centers, persistent=False)
+            self.register_buffer("bin_slots", torch.tensor(flat), persistent=False)  # (sum bins,)
+            d_out = sum(cfg.bins)
+        else:
+            d_out = A
+        self.manip_net = ManipulationNetwork(cfg.context_dim, cfg.hidden, d_out)
+        self._maps: dict[str, Tensor] = {}
+
+    # -- demonstration side ------------------------------------------------------------------
+
+    def prepare_demo(
+        self,
+        demo: Demo,
+        generator: torch.Generator | None = None,
+        copies: int = 1,
+        stage_ends: Sequence[Sequence[int]] | Tensor | None = None,
+    ) -> Demo:
+        """Frames the configured conditioning shows the network (``copies`` only for "full")."""
+        cond = self.config.conditioning
+        if cond == "full":
+            return downsample(demo, self.config.dropout_p, generator, copies)
+        if cond == "final_state":
+            return final_state(demo)
+        if stage_ends is None:
+            raise ValueError('conditioning="snapshot" needs stage_ends')
+        return snapshot(demo, stage_ends)
+
+    def embed_demo(
+        self,
+        demo: Demo,
+        *,
+        generator: torch.Generator | None = None,
+        copies: int = 1,
+        stage_ends: Sequence[Sequence[int]] | Tensor | None = None,
+        select: bool = True,
+    ) -> DemoEmbedding:
+        """Demonstration network on the frames of ``config.conditioning`` (``copies``
+        downsampled copies for "full", one otherwise).
+
+        ``select=False``: ``demo`` already holds the frames to embed (real steps first); then
+        ``copies`` says how many copy-major copies it stacks.
+        """
+        if select:
+            demo = self.prepare_demo(demo, generator, copies, stage_ends)
+            copies = copies if self.config.conditioning == "full" else 1
+        h, weights = self.demo_net(demo)  # (K*B, T', N, D)
+        for i, w in enumerate(weights):
+            self._maps[f"neighbourhood/{i}"] = w.detach()  # (K*B, T', N, Hn, N)
+        return DemoEmbedding(h, demo.mask, demo.block_mask, copies)
+
+    # -- policy --------------------------------------------------------------------------------
+
+    def forward(
+        self,
+        demo: Demo | DemoEmbedding,
+        obs: Observation,
+        demo_index: Tensor | None = None,
+        *,
+        generator: torch.Generator | None = None,
+        stage_ends: Sequence[Sequence[int]] | Tensor | None = None,
+    ) -> Tensor:
+        """Action output for each observation: logits (B_obs, A, max_bins) or mean (B_obs, A).
+
+        ``demo``: a raw :class:`Demo` (frames selected per ``config.conditioning``, one copy) or
+        a :class:`DemoEmbedding`, whose rows ``demo_index`` indexes directly.
+        """
+        emb = (
+            demo
+            if isinstance(demo, DemoEmbedding)
+            else self.embed_demo(demo, generator=generator, stage_ends=stage_ends)
+        )
+        if demo_index is None:
+            if emb.h.shape[0] != obs.blocks.shape[0]:
+                raise ValueError("demo_index is needed when #observations != #demonstrations")
+            demo_index = torch.arange(obs.blocks.shape[0], device=obs.blocks.device)
+        context, maps = self.context_net(emb, obs, demo_index)  # (B_obs, 2 + 6H)
+        self._maps.update(maps)
+        y = self.manip_net(context)  # (B_obs, sum(bins)) or (B_obs, A)
+        if self.config.action_head == "continuous":
+            return y  # (B_obs, A)
+        B, A, nb = y.shape[0], self.config.action_dim, self.bin_centers.shape[1]
+        logits = y.new_full((B, A * nb), _NEG)  # (B_obs, A*max_bins)
+        logits = logits.scatter(1, self.bin_slots.expand(B, -1), y)  # (B_obs, A*max_bins)
+        return logits.view(B, A, nb)  # (B_obs, A, max_bins)
+
+    def action_to_bins(self, actions: Tensor) -> Tensor:
+        """Continuous actions (B, A) -> index of the nearest bin per dimension (B, A) long."""
+        cfg = self.config
+        lo = actions.new_tensor(cfg.action_low)  # (A,)
+        hi = actions.new_tensor(cfg.action_high)  # (A,)
+        n = actions.new_tensor(cfg.bins)  # (A,)
+        idx = torch.round((actions - lo) / (hi - lo) * (n - 1))  # (B, A)
+        return torch.minimum(idx.clamp(min=0), n - 1).long()  # (B, A)
+
+    def loss(self, output: Tensor, target: Tensor) -> Tensor:
+        """Mean over the batch of the per-dimension losses summed over dimensions:
+        cross-entropy (target: bin indices (B, A) long, or actions (B, A) float, binned to the
+        nearest bin) or squared error (target: actions (B, A))."""
+        if self.config.action_head == "continuous":
+            return ((output - target) ** 2).sum(-1).mean()
+        if target.is_floating_point():
+            target = self.action_to_bins(target)  # (B, A)
+        B, A, nb = output.shape
+        ce = F.cross_entropy(
+            output.reshape(B * A, nb), target.reshape(B * A), reduction="none"
+        )  # (B*A,)
+        return ce.view(B, A).sum(-1).mean()
+
+    def predict(
+        self,
+        demo: Demo | DemoEmbedding,
+        obs: Observation,
+        demo_index: Tensor | None = None,
+        *,
+        copies: int = 1,
+        generator: torch.Generator | None = None,
+        stage_ends: Sequence[Sequence[int]] | Tensor | None = None,
+    ) -> Tensor:
+        """Ensemble-averaged prediction: per-dimension bin probabilities (B_obs, A, max_bins)
+        or mean (B_obs, A), averaged over the K copies of the embedding (``copies`` when a raw
+        demonstration is given)."""
+        emb = (
+            demo
+            if isinstance(demo, DemoEmbedding)
+            else self.embed_demo(demo, generator=generator, copies=copies, stage_ends=stage_ends)
+        )
+        K, Bd = emb.copies, emb.num_demos
+        Bo = obs.blocks.shape[0]
+        if demo_index is None:
+            if Bd != Bo:
+                raise ValueError("demo_index is needed when #observations != #demonstrations")
+            demo_index = torch.arange(Bo, device=obs.blocks.device)  # (B_obs,)
+        shift = torch.arange(K, device=demo_index.device)[:, None] * Bd  # (K, 1)
+        index = (shift + demo_index[None, :]).reshape(-1)  # (K*B_obs,) copy-major
+        out = self.forward(emb, obs.repeat(K), index)  # (K*B_obs, ...)
+        if self.config.action_head == "discrete":
+            out = out.softmax(-1)  # (K*B_obs, A, max_bins)
+        return out.view(K, Bo, *out.shape[1:]).mean(0)  # (B_obs, ...)
+
+    @torch.no_grad()
+    def act(
+        self,
+        demo: Demo | DemoEmbedding,
+        obs: Observation,
+        demo_index: Tensor | None = None,
+        **kwargs,
+    ) -> Tensor:
+        """Greedy action (B_obs, A): per dimension the centre of the most probable bin of the
+        ensemble-averaged probabilities, or the averaged mean. ``kwargs`` as :meth:`predict`."""
+        pred = self.predict(demo, obs, demo_index, **kwargs)
+        if self.config.action_head == "continuous":
+            return pred  # (B_obs, A)
+        idx = pred.argmax(-1)  # (B_obs, A)
+        return self.bin_centers.gather(1, idx.t()).t()  # (B_obs, A)
+
+    def attention_maps(self) -> dict[str, Tensor]:
+        """Attention weights (detached) of the latest passes:
+
+        ``neighbourhood/{i}`` (B_demo, T', N, Hn, N) per residual block (latest embed_demo),
+        ``temporal/{s}`` (B_obs, H, T') per LSTM step, ``spatial/{s}`` (B_obs, N, H, N),
+        ``final`` (B_obs, 2, H, N) (latest forward).
+        """
+        return dict(self._maps)
+
+
+__all__ = [
+    "ContextNetwork",
+    "Demo",
+    "DemoEmbedding",
+    "DemonstrationNetwork",
+    "ManipulationNetwork",
+    "NeighbourhoodAttention",
+    "Observation",
+    "StackingNetConfig",
+    "StackingPolicyNet",
+    "TemporalConv",
+    "WNLSTMCell",
+    "downsample",
+    "final_state",
+    "select_frames",
+    "snapshot",
+    "stage_end_frames",
+    "temporal_dropout_frames",
+]

@@ -1,0 +1,285 @@
+"""From stored block-stacking demonstrations to the network and back to actions.
+
+* :func:`collate_demos` / :func:`collate_obs`: :class:`osil.data.hdf5.Demo` (``obs/block_rel``
+  ``(T+1, N, 3)``, ``obs/gripper_state`` ``(T+1, 2)``) -> the network's padded
+  :class:`~osil.stacking.network.Demo` / :class:`~osil.stacking.network.Observation`. The block
+  axis stays in label order in both (slot i = block i of the layout), so the current state and
+  the demonstration are aligned block by block; a batch mixing block counts is padded and masked.
+* :class:`PairSampler`: the paired sampling of section 3.3 (tasks with replacement; one
+  demonstration to condition on, observation-action pairs from *another* trajectory of the same
+  task). Conditioning always uses expert demonstrations; the pairs may also come from DAgger
+  rollouts (``extra``).
+* :func:`make_batch_fn` / :func:`loss_fn`: what :class:`osil.train.Trainer` needs. The regression
+  target is ``actions_clean`` (the demonstrator's noise-free action in the visited state), binned
+  for the discrete head. Temporal dropout draws from a generator seeded by the batch, so a resumed
+  run sees the same frames.
+* :class:`LearnedPolicy`: acts in environments; embeds each conditioning demonstration once
+  (``copies`` downsampled copies = the K-ensemble), then every step is one context+manipulation
+  forward for all the environments it is given (greedy action; ensembles average the bin
+  distributions or the means).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from osil.data.hdf5 import Demo as StoredDemo
+from osil.data.sampler import PairedBatch
+from osil.stacking import network as N
+
+BLOCK_KEY = "block_rel"
+ROBOT_KEY = "gripper_state"
+TARGET_KEY = "actions_clean"
+
+
+# ------------------------------------------------------------------------------ collation
+
+def collate_demos(
+    demos: Sequence[StoredDemo], num_blocks: int | None = None, device=None
+) -> tuple[N.Demo, torch.Tensor]:
+    """Pad ``B`` stored demonstrations to ``T = max frames`` and ``N = max blocks``.
+
+    Returns the network's :class:`~osil.stacking.network.Demo` (all ``T+1`` frames of each,
+    real frames first) and ``stage_ends (B, S)`` long padded with -1 (frame indices).
+    """
+    B = len(demos)
+    T = max(d.obs[BLOCK_KEY].shape[0] for d in demos)
+    n = max(d.obs[BLOCK_KEY].shape[1] for d in demos)
+    n = max(n, num_blocks or 0)
+    blocks = np.zeros((B, T, n, 3), np.float32)
+    robot = np.zeros((B, T, 2), np.float32)
+    mask = np.zeros((B, T), bool)
+    bmask = np.zeros((B, n), bool)
+    S = max(len(d.extras.get("stage_ends", ())) for d in demos)
+    ends = np.full((B, max(S, 1)), -1, np.int64)
+    for b, d in enumerate(demos):
+        x = d.obs[BLOCK_KEY]
+        t, k = x.shape[:2]
+        blocks[b, :t, :k] = x
+        robot[b, :t] = d.obs[ROBOT_KEY]
+        mask[b, :t] = True
+        bmask[b, :k] = True
+        se = np.asarray(d.extras.get("stage_ends", ()), np.int64)
+        se = np.minimum(se, t - 1)  # a stage may end at the last frame
+        ends[b, : len(se)] = se
+        if len(se) == 0:
+            ends[b, 0] = t - 1  # no recorded stage end: the final frame
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    demo = N.Demo(
+        torch.from_numpy(blocks).to(dev), torch.from_numpy(robot).to(dev),
+        torch.from_numpy(mask).to(dev), torch.from_numpy(bmask).to(dev),
+    )
+    return demo, torch.from_numpy(ends).to(dev)
+
+
+def collate_obs(
+    block_rel: Sequence[np.ndarray] | np.ndarray,
+    gripper_state: Sequence[np.ndarray] | np.ndarray,
+    num_blocks: int,
+    device=None,
+) -> N.Observation:
+    """Current states (each ``(n_i, 3)`` blocks, ``(2,)`` gripper) padded to ``num_blocks``
+    slots (the padded slots are masked by their demonstration's block mask)."""
+    B = len(block_rel)
+    blocks = np.zeros((B, num_blocks, 3), np.float32)
+    for i, x in enumerate(block_rel):
+        blocks[i, : len(x)] = x
+    robot = np.asarray(np.stack(gripper_state), np.float32).reshape(B, 2)
+    dev = torch.device(device) if device is not None else torch.device("cpu")
+    return N.Observation(torch.from_numpy(blocks).to(dev), torch.from_numpy(robot).to(dev))
+
+
+# ------------------------------------------------------------------------------ sampling
+
+class PairSampler:
+    """Section 3.3's paired sampler, with optional extra (DAgger) trajectories for the pairs.
+
+    Each batch draws ``batch_tasks`` tasks with replacement; per task one expert demonstration
+    ``i`` to condition on and ``pairs_per_demo`` (observation, action) pairs from another
+    trajectory of the task: any expert demonstration other than ``i`` or any extra trajectory.
+    With no extras it draws exactly as :class:`osil.data.sampler.PairedSampler`.
+    """
+
+    def __init__(
+        self,
+        demos: Mapping[str, Sequence[StoredDemo]],
+        batch_tasks: int,
+        pairs_per_demo: int,
+        extra: Mapping[str, Sequence[StoredDemo]] | None = None,
+        step_extras: Sequence[str] = (TARGET_KEY, "actions_discrete"),
+    ):
+        short = [t for t, d in demos.items() if len(d) < 2]
+        if short:
+            raise ValueError(
+                f"tasks {short[:5]} have fewer than 2 demonstrations; the paired sampler needs "
+                "two per task (one to condition on, another to imitate): collect more"
+            )
+        if not demos:
+            raise ValueError("no demonstrations to sample from")
+        self.demos = demos
+        self.extra = {t: list(v) for t, v in (extra or {}).items() if len(v)}
+        self.tasks = sorted(demos)
+        self.batch_tasks = batch_tasks
+        self.pairs_per_demo = pairs_per_demo
+        self.step_extras = tuple(step_extras)
+
+    def sample(self, rng: np.random.Generator) -> PairedBatch:
+        B, K = self.batch_tasks, self.pairs_per_demo
+        task_ids = rng.integers(len(self.tasks), size=B)
+        tasks, cond, pairs = [], [], []
+        for t in task_ids:
+            task = self.tasks[t]
+            expert = self.demos[task]
+            extra = self.extra.get(task, [])
+            n = len(expert)
+            i = int(rng.integers(n))
+            j = int(rng.integers(n - 1 + len(extra)))
+            if j < n - 1:
+                other = expert[j + (j >= i)]  # another expert demonstration
+            else:
+                other = extra[j - (n - 1)]
+            steps = rng.integers(other.num_steps, size=K)
+            tasks.append(task)
+            cond.append(expert[i])
+            pairs.append((other, steps))
+        n = max(d.obs[BLOCK_KEY].shape[1] for d, _ in pairs)
+        obs = {
+            BLOCK_KEY: np.concatenate([_pad_blocks(d.obs[BLOCK_KEY][s], n) for d, s in pairs]),
+            ROBOT_KEY: np.concatenate([d.obs[ROBOT_KEY][s] for d, s in pairs]),
+        }
+        actions = np.concatenate([d.actions[s] for d, s in pairs])
+        extras = {
+            key: np.concatenate([d.extras[key][s] for d, s in pairs])
+            for key in self.step_extras if key in pairs[0][0].extras
+        }
+        return PairedBatch(tasks, cond, obs, actions, np.repeat(np.arange(B), K), extras)
+
+
+def _pad_blocks(x: np.ndarray, n: int) -> np.ndarray:
+    """``(K, n_i, 3)`` -> ``(K, n, 3)`` zero padded (tasks of a batch differ in block count)."""
+    if x.shape[1] == n:
+        return x
+    out = np.zeros((x.shape[0], n, x.shape[2]), x.dtype)
+    out[:, : x.shape[1]] = x
+    return out
+
+
+@dataclass
+class TrainBatch:
+    demo: N.Demo
+    stage_ends: torch.Tensor
+    obs: N.Observation
+    demo_index: torch.Tensor
+    target: torch.Tensor  # (B_obs, 4) float: noise-free actions
+    seed: int  # temporal dropout generator seed
+
+    def to(self, device) -> TrainBatch:
+        d = self.demo
+        return TrainBatch(
+            N.Demo(d.blocks.to(device), d.robot.to(device), d.mask.to(device),
+                   d.block_mask.to(device)),
+            self.stage_ends.to(device),
+            N.Observation(self.obs.blocks.to(device), self.obs.robot.to(device)),
+            self.demo_index.to(device), self.target.to(device), self.seed,
+        )
+
+
+def to_train_batch(batch: PairedBatch, seed: int) -> TrainBatch:
+    demo, ends = collate_demos(batch.cond)
+    n = demo.blocks.shape[2]
+    obs = collate_obs(batch.obs[BLOCK_KEY], batch.obs[ROBOT_KEY], n)
+    target = batch.extras.get(TARGET_KEY, batch.actions)
+    return TrainBatch(demo, ends, obs, torch.from_numpy(batch.demo_index).long(),
+                      torch.from_numpy(np.asarray(target, np.float32)), seed)
+
+
+def make_batch_fn(sampler: PairSampler):
+    """``batch_fn(rng)`` for :class:`osil.train.Trainer` (draws everything from ``rng``).
+
+    Pairs of one batch mix block counts across tasks: observations of different tasks are
+    concatenated after padding per task.
+    """
+
+    def batch_fn(rng: np.random.Generator) -> TrainBatch:
+        b = sampler.sample(rng)
+        return to_train_batch(b, int(rng.integers(2**62)))
+
+    return batch_fn
+
+
+def loss_fn(model: N.StackingPolicyNet, batch: TrainBatch) -> torch.Tensor:
+    """The head's loss (CE over bins of the clean action, or l2) on one batch."""
+    dev = next(model.parameters()).device
+    batch = batch.to(dev)
+    g = torch.Generator().manual_seed(batch.seed)  # CPU generator: device-independent frames
+    out = model(batch.demo, batch.obs, batch.demo_index, generator=g,
+                stage_ends=batch.stage_ends)
+    return model.loss(out, batch.target)
+
+
+# ------------------------------------------------------------------------------ acting
+
+class LearnedPolicy:
+    """Greedy policy of a trained network, conditioned on one demonstration per environment.
+
+    Args:
+        net: the trained :class:`~osil.stacking.network.StackingPolicyNet` (put in eval mode).
+        demos: the conditioning demonstrations (one per environment slot).
+        copies: ensemble size K for temporal dropout ("full" conditioning; 1 otherwise).
+        seed: seeds the K downsamplings.
+
+    :meth:`act` takes the observations of any subset of the slots and returns their actions
+    from ONE forward pass; the demonstration embeddings are computed once, here.
+    """
+
+    def __init__(self, net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int = 10,
+                 seed: int = 0):
+        self.net = net.eval()
+        self.device = next(net.parameters()).device
+        demo, ends = collate_demos(demos, device=self.device)
+        self.num_blocks = demo.blocks.shape[2]
+        g = torch.Generator().manual_seed(int(seed))
+        with torch.no_grad():
+            self.embedding = net.embed_demo(demo, generator=g, copies=copies, stage_ends=ends)
+
+    def __len__(self) -> int:
+        return self.embedding.num_demos
+
+    @torch.no_grad()
+    def act(self, observations: Sequence[Mapping[str, np.ndarray]],
+            index: Sequence[int] | None = None) -> np.ndarray:
+        """Actions ``(len(observations), 4)`` float32; ``index[i]``: the demonstration slot of
+        observation i (default: 0..n-1)."""
+        if index is None:
+            index = range(len(observations))
+        obs = collate_obs([o[BLOCK_KEY] for o in observations],
+                          [o[ROBOT_KEY] for o in observations], self.num_blocks, self.device)
+        di = torch.as_tensor(list(index), dtype=torch.long, device=self.device)
+        a = self.net.act(self.embedding, obs, di)  # (n, 4)
+        return np.clip(a.cpu().numpy().astype(np.float32), -1.0, 1.0)
+
+
+def build_net(config: N.StackingNetConfig, demos: Mapping[str, Sequence[StoredDemo]],
+              seed: int, batch_tasks: int = 8, pairs_per_demo: int = 8) -> N.StackingPolicyNet:
+    """A fresh network with the data-dependent weight-norm init on one training batch."""
+    from osil.nn.weightnorm import data_dependent_init
+
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        net = N.StackingPolicyNet(config)
+    rng = np.random.default_rng(seed)
+    batch = make_batch_fn(PairSampler(demos, batch_tasks, pairs_per_demo))(rng)
+    g = torch.Generator().manual_seed(seed)
+    data_dependent_init(net, batch.demo, batch.obs, batch.demo_index, generator=g,
+                        stage_ends=batch.stage_ends)
+    return net
+
+
+__all__ = [
+    "LearnedPolicy", "PairSampler", "TrainBatch", "build_net", "collate_demos", "collate_obs",
+    "loss_fn", "make_batch_fn", "to_train_batch",
+]

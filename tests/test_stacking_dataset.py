@@ -1,0 +1,89 @@
+import h5py
+import numpy as np
+import pandas as pd
+import pytest
+
+from osil.config import load_config
+from osil.data.hdf5 import SchemaError
+from osil.stacking import dataset as D
+
+
+@pytest.fixture
+def cfg():
+    # two 1-stage layouts, 2 demonstrations each in shards of 1: four shards, in one process
+    return load_config("stacking_data", "ci", layouts_per_stage=2, demos_per_task=2,
+                       demos_per_shard=1, workers=1)
+
+
+def test_layouts_for_respects_limits(cfg):
+    lays = D.layouts_for(cfg)
+    assert len(lays["train"]) == 2 and all(lay.num_stages == 1 for lay in lays["train"])
+    assert {lay.num_stages for lay in lays["test"]} == {2}
+    full = D.task_set()
+    assert len(full["train"]) == 140 and len(full["test"]) == 43
+
+
+@pytest.mark.slow
+def test_collected_demonstrations_and_resume(cfg, monkeypatch, tmp_path):
+    clean = D.load_dataset(cfg, "train", progress=False)
+    assert sorted(clean) == sorted(D.task_name(lay) for lay in D.layouts_for(cfg)["train"])
+    for task, demos in clean.items():
+        layout = D.layout_of(task)
+        assert len(demos) == 2
+        for d in demos:
+            T = d.num_steps
+            assert d.obs["block_rel"].shape == (T + 1, layout.num_blocks, 3)
+            assert d.obs["gripper_state"].shape == (T + 1, 2)
+            assert d.actions.shape == (T, 4) and d.extras["actions_clean"].shape == (T, 4)
+            assert d.extras["actions_discrete"].dtype == np.int16
+            assert len(d.extras["stage_ends"]) == layout.num_stages
+            assert d.extras["stage_ends"][-1] <= T and d.attrs["success"]
+            # the relative observation is the absolute one minus the gripper's
+            np.testing.assert_allclose(
+                d.obs["block_rel"], d.obs["block_pos"] - d.obs["gripper_pos"][:, None], atol=1e-5)
+
+    # a killed collection resumes: nothing lost, nothing duplicated, same demonstrations
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "second"))
+    real = D._collect_shard
+    calls = []
+
+    def dying(shard):
+        calls.append(shard["seed"])
+        if len(calls) == 3:
+            raise KeyboardInterrupt("killed")
+        return real(shard)
+
+    monkeypatch.setattr(D, "_collect_shard", dying)
+    with pytest.raises(KeyboardInterrupt):
+        D.get_dataset(cfg, "train", progress=False)
+    shard_dir = D.dataset_path(cfg, "train").with_name("train.h5.shards")
+    assert len(list(shard_dir.glob("shard_*.h5"))) == 2
+    monkeypatch.setattr(D, "_collect_shard", real)
+    resumed = D.load_dataset(cfg, "train", progress=False)
+    for task in clean:
+        assert len(resumed[task]) == len(clean[task])
+        for a, b in zip(clean[task], resumed[task]):
+            np.testing.assert_array_equal(a.actions, b.actions)
+
+    # a file of another schema version is refused with the fix
+    path = D.dataset_path(cfg, "train")
+    with h5py.File(path, "a") as f:
+        f.attrs["schema_version"] = 0
+    with pytest.raises(SchemaError, match="collect the demonstrations again"):
+        D.get_dataset(cfg, "train", progress=False)
+
+
+def test_summaries_count_episodes():
+    df = pd.DataFrame({
+        "stages": [1, 1, 1, 2, 2],
+        "success": [True, True, False, True, False],
+        "outcome": ["success", "success", "manipulation failure", "success", "wrong move"],
+    })
+    s = D.success_by(df)
+    assert s.loc[1, "episodes"] == 3 and s.loc[1, "success"] == pytest.approx(2 / 3)
+    assert s.loc[2, "ci_low"] < 0.5 < s.loc[2, "ci_high"]
+    b = D.breakdown_by(df)
+    assert list(b.columns[:4]) == D.OUTCOME_ORDER
+    assert b.loc[1, "manipulation failure"] == pytest.approx(100 / 3)
+    assert b.loc[2, "wrong move"] == 50 and b.loc[2, "recoverable failure"] == 0
+    np.testing.assert_allclose(b[D.OUTCOME_ORDER].sum(axis=1), 100)

@@ -1,0 +1,430 @@
+"""Tests of the block-stacking policy network (osil/stacking/network.py) and weight norm."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from osil.nn.weightnorm import WNConv1d, WNLinear, data_dependent_init, weightnorm_layers
+from osil.stacking.network import (
+    Demo,
+    DemoEmbedding,
+    Observation,
+    StackingNetConfig,
+    StackingPolicyNet,
+    downsample,
+    final_state,
+    select_frames,
+    snapshot,
+    temporal_dropout_frames,
+)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny tensors on a shared CPU: one intra-op thread (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+SMALL = {"D": 16, "heads": 2, "nbr_heads": 2, "hidden": (32, 32)}
+
+
+def make_net(seed: int = 0, **kw) -> StackingPolicyNet:
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)  # parameter init draws from the global RNG
+        return StackingPolicyNet(StackingNetConfig(**{**SMALL, **kw}))
+
+
+def gen(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(seed)
+
+
+def make_demo(lengths, nblocks, T=None, N=None, seed=0, fill=0.0) -> Demo:
+    """Random demonstrations with the given lengths / block counts, padded to (T, N) with
+    ``fill`` (NaN-free garbage when nonzero) in the padded entries."""
+    g = gen(seed)
+    T = T or max(lengths)
+    N = N or max(nblocks)
+    B = len(lengths)
+    blocks = torch.full((B, T, N, 3), fill)
+    robot = torch.full((B, T, 2), fill)
+    for b, (L, n) in enumerate(zip(lengths, nblocks, strict=True)):
+        blocks[b, :L, :n] = torch.randn(L, n, 3, generator=g)
+        robot[b, :L] = torch.randn(L, 2, generator=g)
+    mask = torch.arange(T)[None] < torch.tensor(lengths)[:, None]
+    block_mask = torch.arange(N)[None] < torch.tensor(nblocks)[:, None]
+    return Demo(blocks, robot, mask, block_mask)
+
+
+def make_obs(demo_index, nblocks, N=None, seed=1, fill=0.0) -> Observation:
+    g = gen(seed)
+    N = N or max(nblocks)
+    blocks = torch.full((len(demo_index), N, 3), fill)
+    for i, d in enumerate(demo_index):
+        n = nblocks[d]
+        blocks[i, :n] = torch.randn(n, 3, generator=g)
+    robot = torch.randn(len(demo_index), 2, generator=g)
+    return Observation(blocks, robot)
+
+
+def pad_demo(demo: Demo, T: int, N: int, fill: float) -> Demo:
+    B, T0, N0, _ = demo.blocks.shape
+    blocks = torch.full((B, T, N, 3), fill)
+    robot = torch.full((B, T, 2), fill)
+    blocks[:, :T0, :N0] = demo.blocks
+    robot[:, :T0] = demo.robot
+    mask = torch.zeros(B, T, dtype=torch.bool)
+    mask[:, :T0] = demo.mask
+    block_mask = torch.zeros(B, N, dtype=torch.bool)
+    block_mask[:, :N0] = demo.block_mask
+    blocks[~mask] = fill  # garbage everywhere outside the real steps and blocks
+    robot[~mask] = fill
+    blocks.masked_fill_(~block_mask[:, None, :, None], fill)
+    return Demo(blocks, robot, mask, block_mask)
+
+
+def pad_obs(obs: Observation, N: int, fill: float) -> Observation:
+    B, N0, _ = obs.blocks.shape
+    blocks = torch.full((B, N, 3), fill)
+    blocks[:, :N0] = obs.blocks
+    return Observation(blocks, obs.robot.clone())
+
+
+LENGTHS, NBLOCKS = [60, 23, 41], [5, 2, 3]
+DEMO_INDEX = torch.tensor([0, 0, 1, 2, 2, 1, 0])
+
+
+# ------------------------------------------------------------------------------ frame selection
+
+
+def test_temporal_dropout_frames_counts_order_and_reproducibility():
+    mask = torch.arange(1000)[None] < torch.tensor([1000, 400, 7, 1])[:, None]
+    frames, fmask = temporal_dropout_frames(mask, 0.95, gen(3), copies=2)
+    assert frames.shape == (8, 50) and fmask.shape == (8, 50)
+    assert fmask.sum(1).tolist() == [50, 20, 1, 1] * 2  # ceil(L * 0.05), >= 1
+    lengths = mask.sum(1).repeat(2)
+    for r in range(8):
+        f = frames[r, fmask[r]]
+        assert bool((f[1:] > f[:-1]).all()) and int(f.max()) < int(lengths[r])
+    assert not torch.equal(frames[0], frames[4])  # copies are independent draws
+    frames2, _ = temporal_dropout_frames(mask, 0.95, gen(3), copies=2)
+    assert torch.equal(frames, frames2)  # same generator seed, same frames
+    # the kept frames are spread over the whole demonstration (uniform, not a prefix)
+    big, _ = temporal_dropout_frames(torch.ones(200, 1000, dtype=torch.bool), 0.95, gen(4))
+    assert abs(big.float().mean().item() - 499.5) < 15
+
+
+def test_downsample_gathers_the_selected_frames():
+    demo = make_demo([30, 12], [3, 2], seed=5)
+    out = downsample(demo, 0.8, gen(0), copies=3)
+    frames, fmask = temporal_dropout_frames(demo.mask, 0.8, gen(0), copies=3)
+    assert out.blocks.shape == (6, 6, 3, 3) and out.mask.sum(1).tolist() == [6, 3] * 3
+    for r in range(6):
+        b = r % 2
+        f = frames[r, fmask[r]]
+        assert torch.equal(out.blocks[r, : len(f)], demo.blocks[b, f])
+        assert torch.equal(out.robot[r, : len(f)], demo.robot[b, f])
+        assert torch.equal(out.block_mask[r], demo.block_mask[b])
+
+
+def test_final_state_and_snapshot_frame_selection():
+    T, N = 9, 2
+    t = torch.arange(T, dtype=torch.float)
+    blocks = t[None, :, None, None].expand(2, T, N, 3).clone()  # value = time index
+    blocks[1] += 100
+    robot = t[None, :, None].expand(2, T, 2).clone()
+    demo = Demo(blocks, robot, torch.arange(T)[None] < torch.tensor([9, 5])[:, None])
+    fs = final_state(demo)
+    assert fs.blocks.shape == (2, 1, N, 3) and bool(fs.mask.all())
+    assert fs.blocks[:, 0, 0, 0].tolist() == [8.0, 104.0]  # last real frame of each
+    sn = snapshot(demo, [[2, 5, 8], [1, 4]])
+    assert sn.mask.tolist() == [[True, True, True], [True, True, False]]
+    assert sn.blocks[0, :, 0, 0].tolist() == [2.0, 5.0, 8.0]
+    assert sn.blocks[1, :2, 0, 0].tolist() == [101.0, 104.0]
+    assert sn.robot[1, :2, 0].tolist() == [1.0, 4.0]
+    padded = snapshot(demo, torch.tensor([[2, 5, 8], [1, 4, -1]]))
+    assert torch.equal(padded.blocks[padded.mask], sn.blocks[sn.mask])
+    with pytest.raises(ValueError):
+        snapshot(demo, [[2], [7]])  # step 7 of demo 1 is padding
+    with pytest.raises(ValueError):
+        select_frames(demo, torch.tensor([[0], [6]]))
+
+
+def test_conditioning_variants_embed_the_selected_frames():
+    demo = make_demo([20, 11], [3, 2], seed=2)
+    stage_ends = [[6, 13, 19], [10]]
+    for cond, expect in [
+        ("final_state", final_state(demo)),
+        ("snapshot", snapshot(demo, stage_ends)),
+    ]:
+        net = make_net(conditioning=cond).eval()
+        emb = net.embed_demo(demo, stage_ends=stage_ends, copies=5)
+        ref = net.embed_demo(expect, select=False)
+        assert emb.copies == 1 and torch.equal(emb.time_mask, expect.mask)
+        torch.testing.assert_close(emb.h, ref.h)
+    net = make_net(conditioning="snapshot")
+    with pytest.raises(ValueError):
+        net.embed_demo(demo)
+
+
+# ------------------------------------------------------------------------------ shapes
+
+
+def test_module_shapes_mixed_lengths_and_block_counts():
+    net = make_net(D=64, hidden=(256, 256)).train()
+    demo = make_demo(LENGTHS, NBLOCKS)
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS)
+    emb = net.embed_demo(demo, generator=gen(0))
+    Tk = [math.ceil(L * 0.05) for L in LENGTHS]  # 3, 2, 3
+    assert emb.h.shape == (3, max(Tk), 5, 64) and emb.time_mask.sum(1).tolist() == Tk
+    out = net(emb, obs, DEMO_INDEX)
+    assert out.shape == (7, 4, 11)
+    assert bool((out[:, 3, 2:] == -1e9).all())  # the grip dimension has 2 bins
+    maps = net.attention_maps()
+    H = 2
+    assert maps["neighbourhood/0"].shape == (3, max(Tk), 5, 2, 5)
+    assert maps["temporal/3"].shape == (7, H, max(Tk))
+    assert maps["spatial/0"].shape == (7, 5, H, 5)
+    assert maps["final"].shape == (7, 2, H, 5)
+    # weights live only on real steps / blocks and are normalised
+    tw = maps["temporal/0"]
+    torch.testing.assert_close(tw.sum(-1), torch.ones(7, H))
+    assert bool((tw[DEMO_INDEX == 1][..., 2:] == 0).all())  # demo 1 has 2 kept steps
+    sw, fw = maps["spatial/1"], maps["final"]
+    assert bool((sw[DEMO_INDEX == 2][..., 3:] == 0).all())  # demo 2 has 3 blocks
+    assert bool((fw[DEMO_INDEX == 1][..., 2:] == 0).all())
+    assert len(list(net.context_net.cells)) == 4  # untied LSTM cells
+    assert net.config.context_dim == 2 + 6 * H
+    ens = net.embed_demo(demo, generator=gen(0), copies=10)
+    assert ens.h.shape[0] == 30 and ens.num_demos == 3
+    assert net.act(ens, obs, DEMO_INDEX).shape == (7, 4)
+    cont = make_net(D=64, action_head="continuous")
+    assert cont(demo, obs, DEMO_INDEX, generator=gen(0)).shape == (7, 4)
+
+
+def test_demo_index_equals_repeating_the_demonstrations():
+    net = make_net().eval()
+    demo = make_demo(LENGTHS, NBLOCKS)
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS)
+    emb = net.embed_demo(demo, generator=gen(1))
+    shared = net(emb, obs, DEMO_INDEX)
+    rep = DemoEmbedding(emb.h[DEMO_INDEX], emb.time_mask[DEMO_INDEX], emb.block_mask[DEMO_INDEX])
+    torch.testing.assert_close(net(rep, obs), shared, atol=1e-5, rtol=0)
+
+
+# ------------------------------------------------------------------------------ masking
+
+
+@pytest.mark.parametrize(("padding", "separate"), [("causal", False), ("same", True)])
+def test_padding_blocks_and_steps_leaves_outputs_unchanged(padding, separate):
+    net = make_net(conv_padding=padding, separate_head_queries=separate).eval()
+    raw = make_demo(LENGTHS, NBLOCKS, seed=3)
+    demo = downsample(raw, 0.8, gen(7))  # fixed downsampling, T' = 12, N = 5
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS)
+    emb = net.embed_demo(demo, select=False)
+    out = net(emb, obs, DEMO_INDEX)
+    maps = net.attention_maps()
+    Tk, N = demo.blocks.shape[1], demo.blocks.shape[2]
+    big = pad_demo(demo, Tk + 7, N + 4, fill=3.7)
+    emb_big = net.embed_demo(big, select=False)
+    out_big = net(emb_big, pad_obs(obs, N + 4, fill=-2.5), DEMO_INDEX)
+    maps_big = net.attention_maps()
+    torch.testing.assert_close(out_big, out, atol=1e-5, rtol=0)
+    real = demo.mask[:, :, None] & demo.block_mask[:, None, :]  # (B, T', N)
+    torch.testing.assert_close(emb_big.h[:, :Tk, :N][real], emb.h[real], atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        maps_big["temporal/2"][..., :Tk], maps["temporal/2"], atol=1e-6, rtol=0
+    )
+    torch.testing.assert_close(maps_big["final"][..., :N], maps["final"], atol=1e-6, rtol=0)
+    assert bool((maps_big["final"][..., N:] == 0).all())
+    # the unpadded demo 1 alone gives the same as its row in the mixed batch
+    one = Demo(demo.blocks[1:2, :, :2], demo.robot[1:2], demo.mask[1:2], demo.block_mask[1:2, :2])
+    one = select_frames(one, torch.arange(int(one.mask.sum()))[None])  # cut its padding
+    i = DEMO_INDEX == 1
+    obs1 = Observation(obs.blocks[i, :2], obs.robot[i])
+    out1 = net(net.embed_demo(one, select=False), obs1, torch.zeros(int(i.sum()), dtype=torch.long))
+    torch.testing.assert_close(out1, out[i], atol=1e-5, rtol=0)
+
+
+def test_causal_conv_ignores_the_future_and_same_does_not():
+    for padding, changes_past in [("causal", False), ("same", True)]:
+        net = make_net(conv_padding=padding).eval()
+        demo = make_demo([10], [3], seed=4)
+        h0 = net.embed_demo(demo, select=False).h
+        demo.blocks[0, 7:] += 1.0  # change the future of step 6
+        h1 = net.embed_demo(demo, select=False).h
+        past_changed = not torch.allclose(h0[:, :7], h1[:, :7], atol=1e-6)
+        assert past_changed == changes_past
+        assert not torch.allclose(h0[:, 7:], h1[:, 7:])
+
+
+# ------------------------------------------------------------------------------ permutations
+
+
+@pytest.mark.parametrize("separate", [False, True])
+def test_permuting_block_labels_permutes_attention_and_keeps_action(separate):
+    net = make_net(separate_head_queries=separate).eval()
+    n = 5
+    demo = downsample(make_demo([40, 33], [n, n], seed=6), 0.8, gen(2))
+    obs = make_obs([0, 0, 1, 1], [n, n])
+    idx = torch.tensor([0, 0, 1, 1])
+    perm = torch.tensor([3, 0, 4, 1, 2])  # new slot i holds old block perm[i]
+    pdemo = Demo(demo.blocks[:, :, perm], demo.robot, demo.mask, demo.block_mask[:, perm])
+    pobs = Observation(obs.blocks[:, perm], obs.robot)
+    out = net(net.embed_demo(demo, select=False), obs, idx)
+    m = net.attention_maps()
+    pout = net(net.embed_demo(pdemo, select=False), pobs, idx)
+    pm = net.attention_maps()
+    torch.testing.assert_close(pout, out, atol=1e-5, rtol=0)
+    for s in range(4):
+        torch.testing.assert_close(pm[f"temporal/{s}"], m[f"temporal/{s}"], atol=1e-6, rtol=0)
+        # spatial (B, N_query, H, N_key): both block axes permute
+        torch.testing.assert_close(
+            pm[f"spatial/{s}"], m[f"spatial/{s}"][:, perm][..., perm], atol=1e-6, rtol=0
+        )
+    torch.testing.assert_close(pm["final"], m["final"][..., perm], atol=1e-6, rtol=0)
+    nb = m["neighbourhood/2"]  # (B, T', N, H, N)
+    torch.testing.assert_close(pm["neighbourhood/2"], nb[:, :, perm][..., perm], atol=1e-6, rtol=0)
+    # a relabelling of only the observation (not the demonstration) changes the policy
+    wrong = net(net.embed_demo(demo, select=False), pobs, idx)
+    assert not torch.allclose(wrong, out, atol=1e-3)
+
+
+# ------------------------------------------------------------------------------ weight norm
+
+
+def _collect_preactivations(net, *args, **kwargs):
+    rec = []
+
+    def hook(mod, inputs, kw, output):
+        mask = kw.get("mask")
+        if isinstance(mod, WNConv1d):
+            y = output.transpose(1, 2)  # (B, L, C)
+        else:
+            y = output
+        y = y.reshape(-1, y.shape[-1]) if mask is None else y[mask.expand(y.shape[:-1])]
+        rec.append((mod, y))
+
+    handles = [m.register_forward_hook(hook, with_kwargs=True) for _, m in weightnorm_layers(net)]
+    with torch.no_grad():
+        net(*args, **kwargs)
+    for h in handles:
+        h.remove()
+    return rec
+
+
+def test_data_dependent_init_normalises_every_layer():
+    net = make_net().train()
+    demo = make_demo(LENGTHS, NBLOCKS, seed=8)
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS, seed=9)
+    before = _collect_preactivations(net, demo, obs, DEMO_INDEX, generator=gen(5))
+    assert max(abs(y.std(0, unbiased=False).mean().item() - 1) for _, y in before) > 0.3
+    data_dependent_init(net, demo, obs, DEMO_INDEX, generator=gen(5))
+    rec = _collect_preactivations(net, demo, obs, DEMO_INDEX, generator=gen(5))
+    names = {id(m): n for n, m in weightnorm_layers(net)}
+    assert len(rec) == len(names)  # every layer reached once
+    for mod, y in rec:
+        name = names[id(mod)]
+        mean, std = y.mean(0), y.std(0, unbiased=False)
+        assert mean.abs().max() < 1e-4, name
+        if name == "context_net.temporal_query.0":  # its input is the zero initial LSTM output
+            assert std.max() < 1e-6
+        else:
+            torch.testing.assert_close(std, torch.ones_like(std), atol=1e-3, rtol=0, msg=name)
+
+
+def test_weightnorm_layers_exclude_masked_positions():
+    g = gen(11)
+    lin = WNLinear(6, 4)
+    x = torch.randn(3, 10, 6, generator=g)
+    mask = torch.rand(3, 10, generator=g) > 0.4
+    x[~mask] = 1e3  # outliers at masked positions must not affect the init
+    data_dependent_init(lin, x, mask=mask)
+    y = lin(x)[mask]
+    torch.testing.assert_close(y.mean(0), torch.zeros(4), atol=1e-4, rtol=0)
+    torch.testing.assert_close(y.std(0, unbiased=False), torch.ones(4), atol=1e-4, rtol=0)
+    # the weight keeps the w = g v / ||v|| form
+    torch.testing.assert_close(lin.weight.norm(dim=1), lin.g.detach())
+
+    conv = WNConv1d(5, 3, kernel_size=2, dilation=2, padding="causal")
+    x = torch.randn(4, 5, 12, generator=g)
+    tmask = torch.arange(12)[None] < torch.tensor([12, 5, 9, 1])[:, None]
+    x.masked_fill_(~tmask[:, None], 50.0)
+    data_dependent_init(conv, x, mask=tmask)
+    y = conv(x, mask=tmask).transpose(1, 2)[tmask]  # (real steps, 3)
+    torch.testing.assert_close(y.mean(0), torch.zeros(3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(y.std(0, unbiased=False), torch.ones(3), atol=1e-4, rtol=0)
+    # masked steps read as zeros, like the zero padding past the sequence end
+    short = conv(x[1:2, :, :5])
+    torch.testing.assert_close(conv(x[1:2], mask=tmask[1:2])[..., :5], short)
+
+
+# ------------------------------------------------------------------------------ training
+
+
+@pytest.mark.parametrize("head", ["discrete", "continuous"])
+def test_both_heads_overfit_a_tiny_problem(head):
+    net = make_net(action_head=head, dropout_p=0.5)
+    demo = make_demo([12, 9, 14, 10], [3, 2, 4, 3], seed=12)
+    idx = torch.arange(4).repeat_interleave(4)  # 16 observations over 4 demonstrations
+    obs = make_obs(idx.tolist(), [3, 2, 4, 3], seed=13)
+    g = gen(14)
+    target = torch.rand(16, 4, generator=g) * 2 - 1
+    target[:, 3] = torch.where(target[:, 3] > 0, 1.0, -1.0)  # grip open / closed
+    data_dependent_init(net, demo, obs, idx, generator=gen(15))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    net.train()
+    losses = []
+    for _ in range(25):
+        loss = net.loss(net(demo, obs, idx, generator=g), target)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert all(math.isfinite(v) for v in losses)
+    assert sum(losses[-5:]) / 5 < 0.3 * sum(losses[:5]) / 5, losses
+
+
+def test_discrete_loss_matches_binned_cross_entropy():
+    net = make_net()
+    logits = torch.randn(5, 4, 11, generator=gen(0))
+    logits[:, 3, 2:] = -1e9
+    target = torch.tensor([[-1.0, 0.0, 0.19, 1.0]] * 5)
+    bins = net.action_to_bins(target)
+    assert bins[0].tolist() == [0, 5, 6, 1]
+    expect = sum(torch.nn.functional.cross_entropy(logits[:, a], bins[:, a]) for a in range(4))
+    torch.testing.assert_close(net.loss(logits, target), expect)
+
+
+# ------------------------------------------------------------------------------ ensembles
+
+
+@pytest.mark.parametrize("head", ["discrete", "continuous"])
+def test_ensemble_averages_over_downsampled_copies(head):
+    net = make_net(action_head=head, dropout_p=0.7).eval()
+    demo = make_demo(LENGTHS, NBLOCKS, seed=16)
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS, seed=17)
+    K, B = 4, 3
+    emb = net.embed_demo(demo, generator=gen(18), copies=K)
+    per_copy = []
+    for k in range(K):
+        out = net(emb, obs, DEMO_INDEX + k * B)  # rows of copy k
+        per_copy.append(out.softmax(-1) if head == "discrete" else out)
+    per_copy = torch.stack(per_copy)  # (K, B_obs, ...)
+    assert not torch.allclose(per_copy[0], per_copy[1], atol=1e-4)  # copies really differ
+    pred = net.predict(emb, obs, DEMO_INDEX)
+    torch.testing.assert_close(pred, per_copy.mean(0), atol=1e-6, rtol=0)
+    act = net.act(emb, obs, DEMO_INDEX)
+    if head == "discrete":
+        expect = net.bin_centers.gather(1, per_copy.mean(0).argmax(-1).t()).t()
+    else:
+        expect = per_copy.mean(0)
+    torch.testing.assert_close(act, expect, atol=1e-6, rtol=0)
+    # a single copy is the plain greedy action of that copy
+    one = DemoEmbedding(emb.h[:B], emb.time_mask[:B], emb.block_mask[:B])
+    torch.testing.assert_close(net.predict(one, obs, DEMO_INDEX), per_copy[0], atol=1e-6, rtol=0)

@@ -1,0 +1,205 @@
+"""Block-stacking policy side: collation, BC, DAgger, checkpoints, batched evaluation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from osil.data.hdf5 import Demo as StoredDemo
+from osil.stacking import dagger as DG
+from osil.stacking import evaluation as EV
+from osil.stacking import experiment as X
+from osil.stacking.network import StackingNetConfig
+from osil.stacking.policy import (
+    LearnedPolicy,
+    PairSampler,
+    build_net,
+    collate_demos,
+    loss_fn,
+    make_batch_fn,
+)
+from osil.train import CheckpointError, Trainer
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+SMALL = dict(D=16, heads=2, nbr_heads=2, hidden=(32, 32), action_head="continuous")
+
+
+def fake_demo(rng, n_blocks=3, T=20, target=0) -> StoredDemo:
+    """Random trajectory whose clean action points at block ``target`` (a learnable rule)."""
+    rel = rng.normal(0, 0.2, (T + 1, n_blocks, 3)).astype(np.float32)
+    grip = rng.normal(0, 1, (T + 1, 2)).astype(np.float32)
+    clean = np.concatenate([np.clip(5 * rel[:-1, target], -1, 1), np.ones((T, 1))], 1)
+    return StoredDemo(
+        obs={"block_rel": rel, "gripper_state": grip},
+        actions=clean.astype(np.float32),
+        extras={"actions_clean": clean.astype(np.float32),
+                "actions_discrete": np.zeros((T, 4), np.int16),
+                "stage_ends": np.array([T // 2, T], np.int32)},
+    )
+
+
+def fake_tasks(seed=0):
+    rng = np.random.default_rng(seed)
+    return {"ab_c": [fake_demo(rng, 3, 20 + i) for i in range(3)],
+            "a_b_cd": [fake_demo(rng, 4, 15 + i, target=1) for i in range(3)]}
+
+
+def net_for(demos, seed=0, **kw):
+    return build_net(StackingNetConfig(**{**SMALL, **kw}), demos, seed, 2, 4)
+
+
+def test_collation_pads_steps_and_blocks():
+    demos = fake_tasks()
+    d, ends = collate_demos([demos["ab_c"][0], demos["a_b_cd"][2]])
+    assert d.blocks.shape == (2, 21, 4, 3)
+    assert d.mask.sum(1).tolist() == [21, 18] and d.block_mask.sum(1).tolist() == [3, 4]
+    assert torch.equal(d.blocks[0, :, :3], torch.from_numpy(demos["ab_c"][0].obs["block_rel"]))
+    assert ends.tolist() == [[10, 20], [8, 17]]
+
+
+def test_sampler_mixes_block_counts_and_batch_is_reproducible():
+    demos = fake_tasks()
+    fn = make_batch_fn(PairSampler(demos, 4, 3))
+    a, b = fn(np.random.default_rng(1)), fn(np.random.default_rng(1))
+    assert a.obs.blocks.shape == (12, 4, 3) and a.target.shape == (12, 4)
+    assert torch.equal(a.obs.blocks, b.obs.blocks) and a.seed == b.seed
+
+
+def test_permuting_block_labels_keeps_the_learned_action():
+    """Block axis stays aligned: relabelling blocks in demo and state leaves the action."""
+    demos = fake_tasks()
+    net = net_for(demos)
+    demo = demos["a_b_cd"][0]
+    perm = np.array([2, 0, 3, 1])
+    pdemo = StoredDemo({k: v[:, perm] if k == "block_rel" else v for k, v in demo.obs.items()},
+                       demo.actions, demo.extras)
+    obs = {"block_rel": demo.obs["block_rel"][5], "gripper_state": demo.obs["gripper_state"][5]}
+    pobs = {"block_rel": obs["block_rel"][perm], "gripper_state": obs["gripper_state"]}
+    a = LearnedPolicy(net, [demo], copies=3, seed=4).act([obs])
+    b = LearnedPolicy(net, [pdemo], copies=3, seed=4).act([pobs])
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+@pytest.mark.parametrize("head", ["continuous", "discrete"])
+def test_batched_act_equals_one_at_a_time(head):
+    demos = fake_tasks()
+    net = net_for(demos, action_head=head)
+    conds = [demos["ab_c"][0], demos["a_b_cd"][1], demos["ab_c"][2]]
+    pol = LearnedPolicy(net, conds, copies=4, seed=0)
+    obs = [{"block_rel": d.obs["block_rel"][3], "gripper_state": d.obs["gripper_state"][3]}
+           for d in conds]
+    together = pol.act(obs)
+    alone = np.concatenate([pol.act([o], [i]) for i, o in enumerate(obs)])
+    np.testing.assert_allclose(together, alone, atol=1e-5)
+    assert together.shape == (3, 4) and np.all(np.abs(together) <= 1)
+
+
+def _trainer(net, demos, path=None, seed=0):
+    return Trainer(net, make_batch_fn(PairSampler(demos, 4, 8)), loss_fn, seed=seed,
+                   meta={"architecture": "StackingPolicyNet"}, checkpoint_path=path,
+                   iterations_per_epoch=5, checkpoint_every=1, device="cpu")
+
+
+def test_tiny_bc_run_lowers_the_loss():
+    demos = fake_tasks()
+    torch.manual_seed(0)
+    tr = _trainer(net_for(demos), demos)
+    tr.fit(60, progress=False)
+    h = tr.history["loss"].to_numpy()
+    assert h[-3:].mean() < 0.6 * h[:2].mean(), h
+
+
+def test_checkpoint_resume_gives_the_same_next_batch_loss(tmp_path):
+    demos = fake_tasks()
+    path = tmp_path / "ckpt.pt"
+    a = _trainer(net_for(demos), demos, path)
+    a.fit(10, progress=False)
+    cont = a.step()
+    b = _trainer(net_for(demos, seed=9), demos, path)  # other init: restored from checkpoint
+    assert b.iteration == 10
+    assert b.step() == pytest.approx(cont, rel=1e-6, abs=1e-7)
+
+
+def test_checkpoint_of_another_variant_is_refused(tmp_path, monkeypatch):
+    from osil.config import load_config
+
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path))
+    cfg = load_config("stacking", "ci")
+    demos = fake_tasks()
+    tr = Trainer(net_for(demos), make_batch_fn(PairSampler(demos, 2, 2)), loss_fn, seed=0,
+                 meta=X.model_meta(cfg, "bc", 0), checkpoint_path=tmp_path / "bc.pt",
+                 iterations_per_epoch=1)
+    tr.fit(1, progress=False)
+    with pytest.raises(CheckpointError, match="conditioning"):
+        X.load_policy(cfg, "final_state", tmp_path / "bc.pt")
+    with pytest.raises(CheckpointError, match="round"):
+        X.load_policy(cfg, "dagger", tmp_path / "bc.pt")
+
+
+# ------------------------------------------------------------------------------ environments
+
+def layout_demo(layout="ab c", seed=0):
+    """A real scripted demonstration of ``layout`` (noise-free)."""
+    from osil.stacking.dataset import episode_to_demo
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    env = load(layout, seed=seed)
+    ep = run_episode(env, ScriptedPolicy.for_env(env))
+    return episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"])
+
+
+@pytest.fixture(scope="module")
+def real_demos():
+    return {"ab_c": [layout_demo("ab c", 0), layout_demo("ab c", 1)]}
+
+
+def test_harness_scripted_succeeds_and_do_nothing_times_out(real_demos):
+    ok = EV.evaluate(EV.ScriptedSpec(0.0), real_demos, 2, seed=0, batch_envs=2)
+    assert ok["outcome"].tolist() == ["success", "success"] and ok["success"].all()
+    one = EV.evaluate(EV.ScriptedSpec(0.0), real_demos, 2, seed=0, batch_envs=1)
+    assert one["steps"].tolist() == ok["steps"].tolist()  # lockstep = one at a time
+    idle = EV.evaluate(EV.ZeroSpec(), real_demos, 1, seed=0)
+    assert idle["outcome"].tolist() == ["recoverable failure"]
+    assert idle["steps"].tolist() == [120] and not idle["success"].any()
+    t = EV.success_table(ok)
+    assert t.loc[("train", 1), "episodes"] == 2 and t.loc[("train", 1), "success"] == 1.0
+
+
+def test_stagewise_starts_at_a_stage_and_runs_one(real_demos):
+    demos = {"abc": [layout_demo("abc", 0)]}
+    df = EV.evaluate_stagewise(EV.ScriptedSpec(0.0), demos, 1, seed=0)
+    assert df["stage"].tolist() == [1, 2] and df["start_stage"].tolist() == [0, 1]
+    assert df["success"].all() and (df["steps"] <= 120).all()
+
+
+def test_dagger_aggregates_labelled_states(real_demos):
+    from osil.stacking.demonstrator import ScriptedPolicy
+    from osil.stacking.task import load
+
+    net = net_for(real_demos)
+    new, rows = DG.collect_rollouts(net, real_demos, 1, seed=3, copies=2, batch_envs=1)
+    (roll,) = new["ab_c"]
+    T = roll.num_steps
+    assert T == rows[0]["steps"] > 0 and roll.obs["block_rel"].shape[0] == T + 1
+    labeller = ScriptedPolicy.for_env(load("ab c", seed=0))
+    for t in (0, T // 2, T - 1):
+        obs = {k: v[t] for k, v in roll.obs.items()}
+        np.testing.assert_allclose(roll.extras["actions_clean"][t], labeller.act(obs))
+    agg = DG.aggregate({}, new, new)
+    assert DG.num_pairs(agg) == 2 * T
+    sampler = PairSampler(real_demos, 16, 1, extra=agg)
+    rng = np.random.default_rng(0)
+    seen = [sampler.sample(rng) for _ in range(5)]
+    rollout_obs = {roll.obs["block_rel"][t].tobytes() for t in range(T)}
+    hits = sum(o.tobytes() in rollout_obs for b in seen for o in b.obs["block_rel"])
+    assert hits > 0  # pairs are drawn from the aggregated rollouts too
