@@ -116,7 +116,12 @@ class Outputs:
         csv_path = self.directory / f"{name}.csv"
         md_path = self.directory / f"{name}.md"
         atomic_write_text(csv_path, df.to_csv())
-        md = (f"{caption}\n\n" if caption else "") + df.to_markdown(floatfmt=float_format[1:])
+        flat = df.copy()
+        if flat.columns.nlevels > 1:  # Markdown has one header row: "Plain LSTM / ours"
+            flat.columns = [" / ".join(str(c) for c in col) for col in flat.columns]
+        if flat.index.nlevels > 1:
+            flat.index = [" / ".join(str(c) for c in row) for row in flat.index]
+        md = (f"{caption}\n\n" if caption else "") + flat.to_markdown(floatfmt=float_format[1:])
         atomic_write_text(md_path, md + "\n")
         self._record(name, [csv_path.name, md_path.name], "table", caption)
         return [csv_path, md_path]

@@ -22,11 +22,19 @@ def cache_dir() -> Path:
     return path
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def temp_path_for(path: str | Path) -> Path:
-    """A fresh temporary path in the same folder as ``path`` (so ``os.replace`` is atomic)."""
+    """A fresh temporary path in the same folder as ``path`` (so ``os.replace`` is atomic),
+    with the permissions a plain ``open(path, "w")`` would give (mkstemp's are 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.fchmod(fd, 0o666 & ~_umask())
     os.close(fd)
     return Path(tmp)
 

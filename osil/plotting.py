@@ -71,6 +71,13 @@ def moving_average(values: pd.Series, window: int) -> pd.Series:
     return values.rolling(window, min_periods=1).mean()
 
 
+def interval_errorbars(rate, low, high, scale: float = 100.0) -> np.ndarray:
+    """``yerr`` (2, n) for matplotlib from rates and interval bounds (clipped at 0 against
+    floating-point round-off at rates of exactly 0 or 1)."""
+    rate, low, high = (np.asarray(x, dtype=float) for x in (rate, low, high))
+    return np.clip(scale * np.vstack([rate - low, high - rate]), 0.0, None)
+
+
 def plot_success_vs(ax, results: pd.DataFrame, x: str, group: str, paper: pd.DataFrame | None,
                     names: Mapping[str, str] | None = None, title: str = ""):
     """Our success (with 95% interval bars) against ``x``, one line per ``group``; the paper's
@@ -80,7 +87,7 @@ def plot_success_vs(ax, results: pd.DataFrame, x: str, group: str, paper: pd.Dat
         sub = sub.sort_values(x)
         colour = f"C{i}"
         y = 100 * sub["success"].to_numpy()
-        err = np.vstack([y - 100 * sub["ci_low"], 100 * sub["ci_high"] - y])
+        err = interval_errorbars(sub["success"], sub["ci_low"], sub["ci_high"])
         ax.errorbar(sub[x], y, yerr=err, color=colour, marker="o", capsize=3,
                     label=f"{names.get(key, key)} (ours)")
         if paper is not None and key in paper:

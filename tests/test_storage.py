@@ -135,3 +135,19 @@ def test_paired_sampler(rng):
 def test_sampler_needs_two_demos(rng):
     with pytest.raises(ValueError, match="fewer than 2 demonstrations"):
         PairedSampler({"a": [_demo(rng)]}, 4, 2, rng)
+
+
+def test_paired_sampler_with_extras_and_padding(rng):
+    demos = {"a": [_demo(rng, T=5, k=i) for i in range(2)]}
+    wide = Demo(obs={"x": np.ones((8, 3), np.float32), "y": np.ones((8, 4, 2), np.float32)},
+                actions=np.full((7, 2), 9.0, np.float32), attrs={"seed": 99})
+    s = PairedSampler(demos, 64, 2, np.random.default_rng(0), extra={"a": [wide]}, pad=True)
+    b = s.sample()
+    from_extra = (b.actions == 9.0).all(1)
+    assert 0 < from_extra.mean() < 1  # pairs come from the other expert demo or the rollout
+    assert all(any(c is d for d in demos["a"]) for c in b.cond)  # conditioning: experts only
+    assert b.obs["y"].shape == (128, 4, 2)
+    np.testing.assert_array_equal(b.obs["y"][~from_extra][:, 2:], 0)  # zero padding
+    plain = PairedSampler(demos, 8, 2, np.random.default_rng(5)).sample()
+    again = PairedSampler(demos, 8, 2, np.random.default_rng(5), extra={}).sample()
+    np.testing.assert_array_equal(plain.actions, again.actions)

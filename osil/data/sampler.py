@@ -42,6 +42,11 @@ class PairedSampler:
         pairs_per_demo: observation-action pairs per conditioning demonstration.
         rng: the generator every random choice is drawn from.
         step_extras: names of per-step extras (``(T, ...)`` arrays) to gather with the pairs.
+        extra: further trajectories per task (e.g. DAgger rollouts labelled by the expert) that
+            the pairs may come from; the conditioning demonstration is always from ``demos``.
+            Without extras the draws are exactly those of the plain sampler.
+        pad: zero-pad observation arrays to a common shape (tasks with different numbers of
+            blocks); the padded entries are the method side's to mask.
     """
 
     def __init__(
@@ -51,6 +56,8 @@ class PairedSampler:
         pairs_per_demo: int,
         rng: np.random.Generator,
         step_extras: Sequence[str] = (),
+        extra: Mapping[str, Sequence[Demo]] | None = None,
+        pad: bool = False,
     ):
         short = [t for t, d in demos.items() if len(d) < 2]
         if short:
@@ -66,6 +73,19 @@ class PairedSampler:
         self.pairs_per_demo = pairs_per_demo
         self.rng = rng
         self.step_extras = tuple(step_extras)
+        self.extra = {t: list(v) for t, v in (extra or {}).items() if len(v)}
+        self.pad = pad
+
+    def _stack(self, arrays: list[np.ndarray]) -> np.ndarray:
+        if not self.pad:
+            return np.concatenate(arrays)
+        shape = np.max([a.shape for a in arrays], axis=0)
+        out = np.zeros((sum(len(a) for a in arrays), *shape[1:]), dtype=arrays[0].dtype)
+        row = 0
+        for a in arrays:
+            out[(slice(row, row + len(a)), *(slice(0, k) for k in a.shape[1:]))] = a
+            row += len(a)
+        return out
 
     def sample(self) -> PairedBatch:
         B, K = self.batch_tasks, self.pairs_per_demo
@@ -74,21 +94,21 @@ class PairedSampler:
         for t in task_ids:
             task = self.tasks[t]
             n = len(self.demos[task])
+            extra = self.extra.get(task, [])
             i = int(self.rng.integers(n))
-            j = int(self.rng.integers(n - 1))
-            j += j >= i  # another demonstration of the same task
-            other = self.demos[task][j]
+            j = int(self.rng.integers(n - 1 + len(extra)))
+            if j < n - 1:
+                other = self.demos[task][j + (j >= i)]  # another demonstration of the task
+            else:
+                other = extra[j - (n - 1)]
             steps = self.rng.integers(other.num_steps, size=K)
             tasks.append(task)
             cond.append(self.demos[task][i])
             pairs.append((other, steps))
-        obs = {
-            key: np.concatenate([d.obs[key][s] for d, s in pairs])
-            for key in pairs[0][0].obs
-        }
+        obs = {key: self._stack([d.obs[key][s] for d, s in pairs]) for key in pairs[0][0].obs}
         actions = np.concatenate([d.actions[s] for d, s in pairs])
         extras = {
-            key: np.concatenate([d.extras[key][s] for d, s in pairs]) for key in self.step_extras
+            key: self._stack([d.extras[key][s] for d, s in pairs]) for key in self.step_extras
         }
         demo_index = np.repeat(np.arange(B), K)
         return PairedBatch(tasks, cond, obs, actions, demo_index, extras)
