@@ -4,8 +4,9 @@ Prints ratios measured side by side in one run (never asserted in tests):
 
 1. environment steps/s of the batched numpy env (E instances) against one ``ParticleReaching``
    dm_env instance stepped E times, with the same actions, plus the rejection sampler's share;
-2. training time (optimisation steps only, 2 threads) until final-state attention reaches 99%
-   test success at N = 10, evaluated every ``--eval-every`` iterations on 200 episodes.
+2. training time (optimisation steps only, 1 thread by default) until final-state attention
+   reaches 99% test success at N = 10, evaluated every ``--eval-every`` iterations on 200
+   episodes.
 
     python benchmarks/particle.py [--envs 1000] [--max-iterations 4000]
 """
@@ -83,7 +84,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--max-iterations", type=int, default=4000)
     ap.add_argument("--eval-every", type=int, default=100)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=1)
     args = ap.parse_args()
     for n in (2, 10):
         bench_env(args.envs, n, args.steps)

@@ -304,11 +304,28 @@ class StackingConfig:
     """Environments stepped in lockstep per worker (one network forward per step)."""
     torch_threads: int = 1
     """Torch intra-op threads (1: measured fastest on a shared 2-core CPU)."""
+    grip_loss: str = "l2"
+    """Continuous head: ``l2`` on the grip too, or ``logistic`` (binary cross-entropy on the
+    open/close sign; the greedy grip is +-1)."""
+    grip_switch_weight: float = 1.0
+    """Loss weight of the (rare) samples whose grip label switches the last grip command."""
+    attention_init_scale: float = 1.0
+    """Initial scale of the attention scoring vectors (1: default init)."""
+    pos_scale: float = 10.0
+    """Input preprocessing: block positions (m) x this before the network (10: 10 cm -> 1)."""
+    robot_scale: tuple[float, ...] = (20.0, 1.0)
+    """Input preprocessing: gripper state (opening in m, grip command +-1) x these."""
     seed: int = 0
     """Master seed of network init, batches, rollouts and evaluation placements."""
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
+    # small: budget-sized, NOT shown to learn. Estimate for notebook 03 on 2 idle cores (from
+    # timings of 2026-12-13 under load, scaled): training 18k iterations x ~75 ms (small data,
+    # dropout 0.95) ~25 min; DAgger rollouts 6 rounds x 440 episodes ~30 min; stage-wise curves
+    # 15 points ~20 min; final evaluation 4 policies + demo ~35 min: ~1.8-2 h. On 1-stage
+    # layouts (2 layouts, 100 demos each) ~6.5k iterations incl. 3 DAgger rounds still gave 0%
+    # success (n=32, 95% upper bound 11%), so expect ~0% here (notebook 03 notes why).
     small = StackingConfig()
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,

@@ -428,3 +428,68 @@ def test_ensemble_averages_over_downsampled_copies(head):
     # a single copy is the plain greedy action of that copy
     one = DemoEmbedding(emb.h[:B], emb.time_mask[:B], emb.block_mask[:B])
     torch.testing.assert_close(net.predict(one, obs, DEMO_INDEX), per_copy[0], atol=1e-6, rtol=0)
+
+
+def test_input_scaling_equals_feeding_scaled_inputs():
+    """pos_scale / robot_scale preprocessing = the unscaled network on pre-scaled inputs."""
+    scaled = make_net(seed=3, pos_scale=10.0, robot_scale=(20.0, 1.0)).eval()
+    plain = make_net(seed=3).eval()
+    plain.load_state_dict(scaled.state_dict())
+    demo = make_demo(LENGTHS, NBLOCKS, seed=20)
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS, seed=21)
+    rs = torch.tensor([20.0, 1.0])
+    demo2 = Demo(demo.blocks * 10, demo.robot * rs, demo.mask, demo.block_mask)
+    obs2 = Observation(obs.blocks * 10, obs.robot * rs)
+    a = scaled(demo, obs, DEMO_INDEX, generator=gen(22))
+    b = plain(demo2, obs2, DEMO_INDEX, generator=gen(22))
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    assert not torch.allclose(a, plain(demo, obs, DEMO_INDEX, generator=gen(22)), atol=1e-3)
+    with pytest.raises(ValueError, match="robot_scale"):
+        StackingNetConfig(robot_scale=(1.0,))
+
+
+def test_logistic_grip_loss_and_greedy_grip():
+    """grip_loss="logistic": xyz l2 + BCE on the grip logit; the greedy grip is +-1."""
+    net = make_net(seed=4, action_head="continuous", grip_loss="logistic").eval()
+    out = torch.tensor([[0.1, -0.2, 0.3, 2.0], [0.0, 0.0, 0.0, -1.0]])
+    target = torch.tensor([[0.0, 0.0, 0.0, 1.0], [0.5, 0.5, 0.5, -1.0]])
+    l2 = torch.tensor([0.01 + 0.04 + 0.09, 0.75])
+    bce = torch.nn.functional.softplus(torch.tensor([-2.0, -1.0]))  # -log sigmoid(+-logit)
+    torch.testing.assert_close(net.loss(out, target), (l2 + bce).mean())
+    demo = make_demo(LENGTHS, NBLOCKS, seed=23)
+    obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS, seed=24)
+    emb = net.embed_demo(demo, generator=gen(25), copies=3)
+    act = net.act(emb, obs, DEMO_INDEX)
+    logit = net.predict(emb, obs, DEMO_INDEX)[:, -1]
+    torch.testing.assert_close(act[:, -1], torch.where(logit >= 0, 1.0, -1.0))
+    with pytest.raises(ValueError, match="grip_loss"):
+        StackingNetConfig(grip_loss="hinge")
+
+
+def test_attention_init_scale_multiplies_every_scoring_vector():
+    from osil.nn.attention import SoftAttention
+
+    base, sharp = make_net(seed=5), make_net(seed=5, attention_init_scale=4.0)
+    pairs = [(a, b) for a, b in zip(base.modules(), sharp.modules(), strict=True)
+             if isinstance(a, SoftAttention)]
+    assert len(pairs) >= 4  # neighbourhood, temporal, spatial and final attention
+    for a, b in pairs:
+        torch.testing.assert_close(b.v, 4.0 * a.v)
+    other = {k: v for k, v in sharp.state_dict().items() if not k.endswith(".v")}
+    for k, v in other.items():
+        torch.testing.assert_close(v, base.state_dict()[k])
+
+
+@pytest.mark.parametrize("grip_loss", ["l2", "logistic"])
+def test_grip_switch_weight_is_a_weighted_mean(grip_loss):
+    """Samples whose grip label flips the last grip command weigh grip_switch_weight."""
+    net = make_net(action_head="continuous", grip_loss=grip_loss, grip_switch_weight=5.0)
+    plain = make_net(action_head="continuous", grip_loss=grip_loss)
+    out = torch.tensor([[0.1, 0.0, 0.0, 0.5], [0.0, 0.2, 0.0, -0.5], [0.0, 0.0, 0.3, 0.2]])
+    target = torch.tensor([[0.0, 0.0, 0.0, -1.0], [0.0, 0.0, 0.0, -1.0], [0.0, 0.0, 0.0, 1.0]])
+    last = torch.tensor([1.0, -1.0, 1.0])  # sample 0 closes: a switch
+    per = torch.stack([plain.loss(out[i : i + 1], target[i : i + 1]) for i in range(3)])
+    w = torch.tensor([5.0, 1.0, 1.0])
+    torch.testing.assert_close(net.loss(out, target, last_grip=last), (w * per).sum() / w.sum())
+    torch.testing.assert_close(net.loss(out, target), per.mean())  # no last_grip: unweighted
+    torch.testing.assert_close(plain.loss(out, target, last_grip=last), per.mean())

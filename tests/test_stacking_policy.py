@@ -203,3 +203,29 @@ def test_dagger_aggregates_labelled_states(real_demos):
     rollout_obs = {roll.obs["block_rel"][t].tobytes() for t in range(T)}
     hits = sum(o.tobytes() in rollout_obs for b in seen for o in b.obs["block_rel"])
     assert hits > 0  # pairs are drawn from the aggregated rollouts too
+
+
+def test_config_preprocessing_and_loss_options_reach_the_network():
+    import dataclasses
+
+    from osil.config import load_config
+
+    cfg = dataclasses.replace(load_config("stacking", "ci"), pos_scale=5.0,
+                              robot_scale=(10.0, 1.0), grip_loss="logistic",
+                              grip_switch_weight=3.0, attention_init_scale=2.0)
+    nc = X.net_config(cfg, "dagger")
+    assert (nc.pos_scale, nc.robot_scale, nc.grip_loss) == (5.0, (10.0, 1.0), "logistic")
+    assert (nc.grip_switch_weight, nc.attention_init_scale) == (3.0, 2.0)
+
+
+def test_loss_fn_weights_grip_switching_samples():
+    """loss_fn hands the observations' last grip command to the loss (grip_switch_weight)."""
+    demos = fake_tasks()
+    for d in (d for ds in demos.values() for d in ds):
+        d.obs["gripper_state"][:, 1] = np.where(np.arange(len(d.obs["gripper_state"])) % 2, 1, -1)
+    batch = make_batch_fn(PairSampler(demos, 4, 8))(np.random.default_rng(0))
+    plain = net_for(demos)
+    weighted = net_for(demos, grip_switch_weight=4.0)
+    weighted.load_state_dict(plain.state_dict())
+    a, b = loss_fn(plain, batch).item(), loss_fn(weighted, batch).item()
+    assert a != pytest.approx(b, rel=1e-4)

@@ -46,7 +46,8 @@ PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot"
 _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
                  "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
                  "dagger_iterations", "iterations_per_epoch", "stagewise_every_epochs",
-                 "stagewise_episodes", "ensemble", "seed")
+                 "stagewise_episodes", "ensemble", "pos_scale", "robot_scale", "grip_loss",
+                 "grip_switch_weight", "attention_init_scale", "seed")
 
 
 # ------------------------------------------------------------------------------ data
@@ -76,7 +77,9 @@ def net_config(cfg: StackingConfig, method: str) -> StackingNetConfig:
     return StackingNetConfig(
         D=cfg.D, heads=cfg.heads, nbr_heads=cfg.heads, hidden=tuple(cfg.hidden),
         action_head=cfg.action_head, bins=tuple(cfg.bins), dropout_p=cfg.dropout_p,
-        conditioning=METHODS[method]["conditioning"],
+        conditioning=METHODS[method]["conditioning"], pos_scale=cfg.pos_scale,
+        grip_loss=cfg.grip_loss, grip_switch_weight=cfg.grip_switch_weight,
+        attention_init_scale=cfg.attention_init_scale, robot_scale=tuple(cfg.robot_scale),
     )
 
 

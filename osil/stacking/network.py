@@ -91,6 +91,20 @@ class StackingNetConfig:
     """"discrete": per-dimension bins + cross-entropy; "continuous": mean + l2"""
     action_dim: int = 4
     """(dx, dy, dz, grip)"""
+    attention_init_scale: float = 1.0
+    """initialisation only: the scoring vectors ``v`` of every soft attention start at this
+    multiple of their default draw (N(0, 1/D), ||v|| ~ 1, i.e. nearly uniform weights over a
+    handful of blocks); > 1 lets the attention start (and become) sharp sooner"""
+    grip_loss: Literal["l2", "logistic"] = "l2"
+    """continuous head only: "l2" regresses the grip like the other dimensions; "logistic"
+    treats the binary grip (>= 0 opens, < 0 closes) as a classification: the last output is a
+    logit trained with binary cross-entropy on (target >= 0), and the greedy action is +-1 by its
+    sign (ensembles average the logits)"""
+    grip_switch_weight: float = 1.0
+    """loss weight of the samples whose grip label differs in sign from the last grip command
+    in the observation (``robot[:, 1]``): the single close / release step of each grasp, rare
+    (~2% of the states) yet decisive; 1.0 = unweighted. Used when :meth:`loss` gets
+    ``last_grip``; the batch loss is then the weighted mean."""
     bins: tuple[int, ...] = (11, 11, 11, 2)
     """bins per action dimension (discrete head), evenly spaced over [action_low, action_high]"""
     action_low: tuple[float, ...] = (-1.0, -1.0, -1.0, -1.0)
@@ -101,12 +115,21 @@ class StackingNetConfig:
     """manipulation network MLP widths (Module 3)"""
     robot_dim: int = 2
     """gripper state size"""
+    pos_scale: float = 1.0
+    """input preprocessing: block positions (metres, ~0.005-0.5) are multiplied by this before
+    the demonstration and context networks (1.0 = raw; 10.0 puts 10 cm at 1.0). Everything
+    downstream (attention reads of positions included) sees the scaled values."""
+    robot_scale: tuple[float, ...] = (1.0, 1.0)
+    """input preprocessing: per-component factor of the gripper state (finger opening in m
+    ~0.002-0.085, last grip command +-1); e.g. (20, 1) puts the opening at ~0.04-1.7"""
 
     def __post_init__(self):
         if self.conditioning not in ("full", "final_state", "snapshot"):
             raise ValueError(f"unknown conditioning {self.conditioning!r}")
         if self.action_head not in ("discrete", "continuous"):
             raise ValueError(f"unknown action_head {self.action_head!r}")
+        if self.grip_loss not in ("l2", "logistic"):
+            raise ValueError(f"unknown grip_loss {self.grip_loss!r}")
         if self.conv_padding not in ("causal", "same"):
             raise ValueError(f"unknown conv_padding {self.conv_padding!r}")
         if not 0.0 <= self.dropout_p < 1.0:
@@ -116,6 +139,9 @@ class StackingNetConfig:
                 raise ValueError(f"{name} needs {self.action_dim} entries")
         if min(self.bins) < 2:
             raise ValueError("every action dimension needs at least 2 bins")
+        if len(self.robot_scale) != self.robot_dim:
+            raise ValueError(f"robot_scale needs {self.robot_dim} entries")
+        self.robot_scale = tuple(float(x) for x in self.robot_scale)
 
     @property
     def context_dim(self) -> int:
@@ -571,6 +597,24 @@ class StackingPolicyNet(nn.Module):
             d_out = A
         self.manip_net = ManipulationNetwork(cfg.context_dim, cfg.hidden, d_out)
         self._maps: dict[str, Tensor] = {}
+        if cfg.attention_init_scale != 1.0:
+            with torch.no_grad():
+                for m in self.modules():
+                    if isinstance(m, SoftAttention):
+                        m.v.mul_(cfg.attention_init_scale)
+
+    # -- input preprocessing -------------------------------------------------------------------
+
+    def _scaled(self, x: Demo | Observation) -> Demo | Observation:
+        """Inputs in network units: positions x ``pos_scale``, gripper state x ``robot_scale``
+        (identity, same object, at the defaults)."""
+        cfg = self.config
+        if cfg.pos_scale == 1.0 and all(r == 1.0 for r in cfg.robot_scale):
+            return x
+        rs = x.robot.new_tensor(cfg.robot_scale)  # (robot_dim,)
+        if isinstance(x, Demo):
+            return Demo(x.blocks * cfg.pos_scale, x.robot * rs, x.mask, x.block_mask)
+        return Observation(x.blocks * cfg.pos_scale, x.robot * rs)
 
     # -- demonstration side ------------------------------------------------------------------
 
@@ -609,7 +653,7 @@ class StackingPolicyNet(nn.Module):
         if select:
             demo = self.prepare_demo(demo, generator, copies, stage_ends)
             copies = copies if self.config.conditioning == "full" else 1
-        h, weights = self.demo_net(demo)  # (K*B, T', N, D)
+        h, weights = self.demo_net(self._scaled(demo))  # (K*B, T', N, D)
         for i, w in enumerate(weights):
             self._maps[f"neighbourhood/{i}"] = w.detach()  # (K*B, T', N, Hn, N)
         return DemoEmbedding(h, demo.mask, demo.block_mask, copies)
@@ -639,7 +683,7 @@ class StackingPolicyNet(nn.Module):
             if emb.h.shape[0] != obs.blocks.shape[0]:
                 raise ValueError("demo_index is needed when #observations != #demonstrations")
             demo_index = torch.arange(obs.blocks.shape[0], device=obs.blocks.device)
-        context, maps = self.context_net(emb, obs, demo_index)  # (B_obs, 2 + 6H)
+        context, maps = self.context_net(emb, self._scaled(obs), demo_index)  # (B_obs, 2 + 6H)
         self._maps.update(maps)
         y = self.manip_net(context)  # (B_obs, sum(bins)) or (B_obs, A)
         if self.config.action_head == "continuous":
@@ -658,19 +702,41 @@ class StackingPolicyNet(nn.Module):
         idx = torch.round((actions - lo) / (hi - lo) * (n - 1))  # (B, A)
         return torch.minimum(idx.clamp(min=0), n - 1).long()  # (B, A)
 
-    def loss(self, output: Tensor, target: Tensor) -> Tensor:
+    def loss(self, output: Tensor, target: Tensor, last_grip: Tensor | None = None) -> Tensor:
         """Mean over the batch of the per-dimension losses summed over dimensions:
         cross-entropy (target: bin indices (B, A) long, or actions (B, A) float, binned to the
-        nearest bin) or squared error (target: actions (B, A))."""
+        nearest bin) or squared error (target: actions (B, A)); with ``grip_loss="logistic"``
+        the grip term is the binary cross-entropy of its logit against ``target >= 0``.
+
+        ``last_grip (B,)``: the observations' last grip command; with ``grip_switch_weight`` != 1
+        the samples whose grip label switches it weigh that much (weighted mean)."""
+        per = self._per_sample_loss(output, target)  # (B,)
+        w_switch = self.config.grip_switch_weight
+        if last_grip is None or w_switch == 1.0:
+            return per.mean()
+        grip = target[:, -1] if target.is_floating_point() else None
+        if grip is None:  # bin indices: the upper half of the grip bins opens
+            grip = target[:, -1].to(per.dtype) - (self.config.bins[-1] - 1) / 2
+        switch = (grip >= 0) != (last_grip.to(per.device) >= 0)  # (B,)
+        w = torch.where(switch, w_switch, 1.0).to(per.dtype)  # (B,)
+        return (w * per).sum() / w.sum()
+
+    def _per_sample_loss(self, output: Tensor, target: Tensor) -> Tensor:
         if self.config.action_head == "continuous":
-            return ((output - target) ** 2).sum(-1).mean()
+            if self.config.grip_loss == "logistic":
+                l2 = ((output[:, :-1] - target[:, :-1]) ** 2).sum(-1)  # (B,)
+                bce = F.binary_cross_entropy_with_logits(
+                    output[:, -1], (target[:, -1] >= 0).to(output.dtype), reduction="none"
+                )  # (B,)
+                return l2 + bce  # (B,)
+            return ((output - target) ** 2).sum(-1)  # (B,)
         if target.is_floating_point():
             target = self.action_to_bins(target)  # (B, A)
         B, A, nb = output.shape
         ce = F.cross_entropy(
             output.reshape(B * A, nb), target.reshape(B * A), reduction="none"
         )  # (B*A,)
-        return ce.view(B, A).sum(-1).mean()
+        return ce.view(B, A).sum(-1)  # (B,)
 
     def predict(
         self,
@@ -715,6 +781,9 @@ class StackingPolicyNet(nn.Module):
         ensemble-averaged probabilities, or the averaged mean. ``kwargs`` as :meth:`predict`."""
         pred = self.predict(demo, obs, demo_index, **kwargs)
         if self.config.action_head == "continuous":
+            if self.config.grip_loss == "logistic":  # logit -> open (+1) / close (-1)
+                grip = torch.where(pred[:, -1:] >= 0, 1.0, -1.0).to(pred.dtype)  # (B_obs, 1)
+                pred = torch.cat([pred[:, :-1], grip], -1)  # (B_obs, A)
             return pred  # (B_obs, A)
         idx = pred.argmax(-1)  # (B_obs, A)
         return self.bin_centers.gather(1, idx.t()).t()  # (B_obs, A)

@@ -212,13 +212,14 @@ def make_batch_fn(sampler: PairSampler):
 
 
 def loss_fn(model: N.StackingPolicyNet, batch: TrainBatch) -> torch.Tensor:
-    """The head's loss (CE over bins of the clean action, or l2) on one batch."""
+    """The head's loss (CE over bins of the clean action, or l2) on one batch; the
+    observations' last grip command goes along for ``grip_switch_weight``."""
     dev = next(model.parameters()).device
     batch = batch.to(dev)
     g = torch.Generator().manual_seed(batch.seed)  # CPU generator: device-independent frames
     out = model(batch.demo, batch.obs, batch.demo_index, generator=g,
                 stage_ends=batch.stage_ends)
-    return model.loss(out, batch.target)
+    return model.loss(out, batch.target, last_grip=batch.obs.robot[:, 1])
 
 
 # ------------------------------------------------------------------------------ acting
