@@ -14,6 +14,17 @@ def _isolated_dirs(tmp_path, monkeypatch):
     monkeypatch.delenv("OSIL_SCALE", raising=False)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _one_torch_thread():
+    """Tiny tensors on a shared CPU: one intra-op thread is fastest (restored afterwards)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)

@@ -21,16 +21,6 @@ from osil.stacking.network import (
     temporal_dropout_frames,
 )
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """Tiny tensors on a shared CPU: one intra-op thread (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 SMALL = {"D": 16, "heads": 2, "nbr_heads": 2, "hidden": (32, 32)}
 
 

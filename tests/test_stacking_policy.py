@@ -21,15 +21,6 @@ from osil.stacking.policy import (
 )
 from osil.train import CheckpointError, Trainer
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 SMALL = dict(D=16, heads=2, nbr_heads=2, hidden=(32, 32), action_head="continuous")
 
 

@@ -40,13 +40,15 @@ class PairedSampler:
         demos: ``{task: [Demo, ...]}``, at least two demonstrations per task.
         batch_tasks: conditioning demonstrations per batch (tasks drawn with replacement).
         pairs_per_demo: observation-action pairs per conditioning demonstration.
-        rng: the generator every random choice is drawn from.
+        rng: the generator every random choice is drawn from (or pass one to each
+            :meth:`sample` call, as a trainer that owns its generator does).
         step_extras: names of per-step extras (``(T, ...)`` arrays) to gather with the pairs.
         extra: further trajectories per task (e.g. DAgger rollouts labelled by the expert) that
             the pairs may come from; the conditioning demonstration is always from ``demos``.
             Without extras the draws are exactly those of the plain sampler.
         pad: zero-pad observation arrays to a common shape (tasks with different numbers of
             blocks); the padded entries are the method side's to mask.
+        obs_keys: the observation keys to gather (default: all of them).
     """
 
     def __init__(
@@ -54,10 +56,11 @@ class PairedSampler:
         demos: Mapping[str, Sequence[Demo]],
         batch_tasks: int,
         pairs_per_demo: int,
-        rng: np.random.Generator,
+        rng: np.random.Generator | None = None,
         step_extras: Sequence[str] = (),
         extra: Mapping[str, Sequence[Demo]] | None = None,
         pad: bool = False,
+        obs_keys: Sequence[str] | None = None,
     ):
         short = [t for t, d in demos.items() if len(d) < 2]
         if short:
@@ -75,6 +78,7 @@ class PairedSampler:
         self.step_extras = tuple(step_extras)
         self.extra = {t: list(v) for t, v in (extra or {}).items() if len(v)}
         self.pad = pad
+        self.obs_keys = tuple(obs_keys) if obs_keys is not None else None
 
     def _stack(self, arrays: list[np.ndarray]) -> np.ndarray:
         if not self.pad:
@@ -87,25 +91,29 @@ class PairedSampler:
             row += len(a)
         return out
 
-    def sample(self) -> PairedBatch:
+    def sample(self, rng: np.random.Generator | None = None) -> PairedBatch:
+        rng = rng if rng is not None else self.rng
+        if rng is None:
+            raise ValueError("PairedSampler.sample needs a generator: pass rng here or at init")
         B, K = self.batch_tasks, self.pairs_per_demo
-        task_ids = self.rng.integers(len(self.tasks), size=B)
+        task_ids = rng.integers(len(self.tasks), size=B)
         tasks, cond, pairs = [], [], []
         for t in task_ids:
             task = self.tasks[t]
             n = len(self.demos[task])
             extra = self.extra.get(task, [])
-            i = int(self.rng.integers(n))
-            j = int(self.rng.integers(n - 1 + len(extra)))
+            i = int(rng.integers(n))
+            j = int(rng.integers(n - 1 + len(extra)))
             if j < n - 1:
                 other = self.demos[task][j + (j >= i)]  # another demonstration of the task
             else:
                 other = extra[j - (n - 1)]
-            steps = self.rng.integers(other.num_steps, size=K)
+            steps = rng.integers(other.num_steps, size=K)
             tasks.append(task)
             cond.append(self.demos[task][i])
             pairs.append((other, steps))
-        obs = {key: self._stack([d.obs[key][s] for d, s in pairs]) for key in pairs[0][0].obs}
+        keys = self.obs_keys or tuple(pairs[0][0].obs)
+        obs = {key: self._stack([d.obs[key][s] for d, s in pairs]) for key in keys}
         actions = np.concatenate([d.actions[s] for d, s in pairs])
         extras = {
             key: self._stack([d.extras[key][s] for d, s in pairs]) for key in self.step_extras

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from osil.data.hdf5 import Demo as StoredDemo
-from osil.data.sampler import PairedBatch
+from osil.data.sampler import PairedBatch, PairedSampler
 from osil.stacking import network as N
 
 BLOCK_KEY = "block_rel"
@@ -95,13 +95,11 @@ def collate_obs(
 
 # ------------------------------------------------------------------------------ sampling
 
-class PairSampler:
-    """Section 3.3's paired sampler, with optional extra (DAgger) trajectories for the pairs.
-
-    Each batch draws ``batch_tasks`` tasks with replacement; per task one expert demonstration
-    ``i`` to condition on and ``pairs_per_demo`` (observation, action) pairs from another
-    trajectory of the task: any expert demonstration other than ``i`` or any extra trajectory.
-    With no extras it draws exactly as :class:`osil.data.sampler.PairedSampler`.
+class PairSampler(PairedSampler):
+    """Section 3.3's paired sampler with the stacking defaults: pairs may also come from extra
+    (DAgger) trajectories, block counts are zero-padded, and only what the network reads is
+    gathered. The conditioning demonstration is always an expert one; the draws are those of
+    :class:`osil.data.sampler.PairedSampler`. Call ``sample(rng)`` with the trainer's generator.
     """
 
     def __init__(
@@ -112,60 +110,8 @@ class PairSampler:
         extra: Mapping[str, Sequence[StoredDemo]] | None = None,
         step_extras: Sequence[str] = (TARGET_KEY, "actions_discrete"),
     ):
-        short = [t for t, d in demos.items() if len(d) < 2]
-        if short:
-            raise ValueError(
-                f"tasks {short[:5]} have fewer than 2 demonstrations; the paired sampler needs "
-                "two per task (one to condition on, another to imitate): collect more"
-            )
-        if not demos:
-            raise ValueError("no demonstrations to sample from")
-        self.demos = demos
-        self.extra = {t: list(v) for t, v in (extra or {}).items() if len(v)}
-        self.tasks = sorted(demos)
-        self.batch_tasks = batch_tasks
-        self.pairs_per_demo = pairs_per_demo
-        self.step_extras = tuple(step_extras)
-
-    def sample(self, rng: np.random.Generator) -> PairedBatch:
-        B, K = self.batch_tasks, self.pairs_per_demo
-        task_ids = rng.integers(len(self.tasks), size=B)
-        tasks, cond, pairs = [], [], []
-        for t in task_ids:
-            task = self.tasks[t]
-            expert = self.demos[task]
-            extra = self.extra.get(task, [])
-            n = len(expert)
-            i = int(rng.integers(n))
-            j = int(rng.integers(n - 1 + len(extra)))
-            if j < n - 1:
-                other = expert[j + (j >= i)]  # another expert demonstration
-            else:
-                other = extra[j - (n - 1)]
-            steps = rng.integers(other.num_steps, size=K)
-            tasks.append(task)
-            cond.append(expert[i])
-            pairs.append((other, steps))
-        n = max(d.obs[BLOCK_KEY].shape[1] for d, _ in pairs)
-        obs = {
-            BLOCK_KEY: np.concatenate([_pad_blocks(d.obs[BLOCK_KEY][s], n) for d, s in pairs]),
-            ROBOT_KEY: np.concatenate([d.obs[ROBOT_KEY][s] for d, s in pairs]),
-        }
-        actions = np.concatenate([d.actions[s] for d, s in pairs])
-        extras = {
-            key: np.concatenate([d.extras[key][s] for d, s in pairs])
-            for key in self.step_extras if key in pairs[0][0].extras
-        }
-        return PairedBatch(tasks, cond, obs, actions, np.repeat(np.arange(B), K), extras)
-
-
-def _pad_blocks(x: np.ndarray, n: int) -> np.ndarray:
-    """``(K, n_i, 3)`` -> ``(K, n, 3)`` zero padded (tasks of a batch differ in block count)."""
-    if x.shape[1] == n:
-        return x
-    out = np.zeros((x.shape[0], n, x.shape[2]), x.dtype)
-    out[:, : x.shape[1]] = x
-    return out
+        super().__init__(demos, batch_tasks, pairs_per_demo, step_extras=step_extras,
+                         extra=extra, pad=True, obs_keys=(BLOCK_KEY, ROBOT_KEY))
 
 
 @dataclass
