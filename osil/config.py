@@ -22,6 +22,7 @@ import dataclasses
 import hashlib
 import json
 import os
+import zlib
 from dataclasses import dataclass, field, fields
 from typing import Any
 
@@ -241,6 +242,13 @@ def load_config(experiment: str, scale: str, **overrides: Any):
 def config_dict(cfg) -> dict[str, Any]:
     """A JSON-ready dict of a config (tuples become lists)."""
     return json.loads(json.dumps(dataclasses.asdict(cfg)))
+
+
+def seed_for(seed: int, *parts) -> int:
+    """A 32-bit seed derived from ``seed`` and a description of its use (data split, task,
+    architecture, evaluation point...), so changing one part of an experiment does not
+    reshuffle the others."""
+    return zlib.crc32(repr((seed, *parts)).encode())
 
 
 def config_hash(obj: Any, length: int = 12) -> str:

@@ -37,11 +37,16 @@ def _pad(d, extra):
     return d
 
 
+def _small_attention_model(arch):
+    torch.manual_seed(0)
+    # N is only needed by the plain LSTM: the attention models take any number of landmarks
+    return M.build(arch, 2, attention_dim=16, mlp_hidden=16,
+                   **({"hidden": 8} if arch == "lstm_attention" else {}))
+
+
 @pytest.mark.parametrize("arch", ["lstm_attention", "final_state_attention"])
 def test_padding_to_more_landmarks_changes_nothing(arch):
-    torch.manual_seed(0)
-    model = M.build(arch, 4, attention_dim=16, mlp_hidden=16,
-                    **({"hidden": 8} if arch == "lstm_attention" else {}))
+    model = _small_attention_model(arch)
     demo, obs, index = _batch(4)
     ref = model(demo, obs, index)
     w_ref = model.last_weights
@@ -55,9 +60,7 @@ def test_padding_to_more_landmarks_changes_nothing(arch):
 
 @pytest.mark.parametrize("arch", ["lstm_attention", "final_state_attention"])
 def test_permuting_landmarks_permutes_attention(arch):
-    torch.manual_seed(0)
-    model = M.build(arch, 5, attention_dim=16, mlp_hidden=16,
-                    **({"hidden": 8} if arch == "lstm_attention" else {}))
+    model = _small_attention_model(arch)
     demo, obs, index = _batch(5)
     ref = model(demo, obs, index)
     w = model.last_weights

@@ -17,7 +17,6 @@ Episodes cycle through the N tasks, so each task gets ``episodes / N`` of them (
 from __future__ import annotations
 
 import time
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +25,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from osil.config import ParticleConfig, config_dict, config_hash
+from osil.config import ParticleConfig, config_dict, config_hash, seed_for
 from osil.data.hdf5 import Demo, DemoFile, write_demos
 from osil.data.sampler import PairedSampler
 from osil.io import cache_dir
@@ -38,11 +37,6 @@ from osil.train import Callback, Trainer, load_checkpoint
 
 FAMILY = "particle"
 SPLITS = ("train", "test")
-
-
-def seed_for(seed: int, *parts) -> int:
-    """A 32-bit seed derived from ``seed`` and a description of its use."""
-    return zlib.crc32(repr((seed, *parts)).encode())
 
 
 def task_name(target: int) -> str:

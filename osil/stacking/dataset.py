@@ -30,14 +30,13 @@ stored; their count is kept per demonstration (``attempts``).
 from __future__ import annotations
 
 import multiprocessing as mp
-import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from osil.config import StackingDataConfig, config_dict, config_hash
+from osil.config import StackingDataConfig, config_dict, config_hash, seed_for
 from osil.data.collect import collect_sharded
 from osil.data.hdf5 import Demo, DemoFile
 from osil.io import cache_dir
@@ -49,10 +48,6 @@ FAMILY = "stacking"
 SPLITS = ("train", "heldout")
 OBS_KEYS = ("block_rel", "gripper_state", "block_pos", "block_quat", "gripper_pos")
 OUTCOME_ORDER = [o.value for o in Outcome]
-
-
-def seed_for(seed: int, *parts) -> int:
-    return zlib.crc32(repr((seed, *parts)).encode())
 
 
 def task_name(layout: Layout | str) -> str:
