@@ -266,9 +266,14 @@ class StackingConfig:
 
     data_scale: str = "small"
     """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
-    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state")
+    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_discrete")
     """Variants: ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
-    ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger)."""
+    ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger),
+    ``bc_discrete`` (``bc`` with the discretised cross-entropy head, whatever ``action_head``
+    says: the measurement behind the default head)."""
+    max_stages: int | None = None
+    """Train and evaluate only on the data's tasks with at most this many stages (None: all).
+    The ``small`` preset uses 2 so that its budget is spent on the stage counts it can learn."""
     D: int = 32
     """Per-block embedding size of the demonstration and context networks (paper: 64)."""
     heads: int = 2
@@ -308,6 +313,10 @@ class StackingConfig:
     (cycled when the task has fewer; the paper: 100)."""
     eval_workers: int = 2
     """Worker processes for evaluation and DAgger rollouts."""
+    train_workers: int = 1
+    """Processes training methods side by side (methods that share a BC pre-training stay in
+    one); each trains on ``torch_threads`` threads and evaluates with
+    ``max(1, eval_workers // train_workers)`` workers. 1: everything in this process."""
     batch_envs: int = 16
     """Environments stepped in lockstep per worker (one network forward per step)."""
     torch_threads: int = 1
@@ -328,24 +337,28 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: budget-sized, NOT shown to learn. Estimate for notebook 03 on 2 idle cores (from
-    # timings of 2026-12-13 under load, scaled): training 18k iterations x ~75 ms (small data,
-    # dropout 0.95) ~25 min; DAgger rollouts 6 rounds x 440 episodes ~30 min; stage-wise curves
-    # 15 points ~20 min; final evaluation 4 policies + demo ~35 min: ~1.8-2 h. On 1-stage
-    # layouts (2 layouts, 100 demos each) ~6.5k iterations incl. 3 DAgger rounds still gave 0%
-    # success (n=32, 95% upper bound 11%), so expect ~0% here (notebook 03 notes why).
-    small = StackingConfig()
+    # small: sized for ~1.5-2 h of notebook 03 on 2 cores, by measurement (2026-12-13, 1
+    # thread): 69-75 ms per iteration for every conditioning on the <= 2-stage tasks; BC alone
+    # on ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations,
+    # so the old 3000 iterations could not learn. Two processes train side by side: (bc, dagger,
+    # bc_discrete) and (snapshot, final_state), ~60-70 min each, then evaluation (20 episodes per
+    # task: >= 100 per stage count and split).
+    small = StackingConfig(
+        max_stages=2, bc_iterations=15_000, dagger_rounds=2, dagger_iterations=5_000,
+        stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2,
+    )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
         bc_iterations=40, dagger_rounds=1, dagger_episodes_per_task=2, dagger_iterations=20,
         iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
-        eval_episodes_per_task=2, eval_workers=1, batch_envs=8,
+        eval_episodes_per_task=2, eval_workers=1, batch_envs=8, max_stages=None,
+        train_workers=1,
     )
     paper = dataclasses.replace(
         small, data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64, bc_iterations=100_000,
         dagger_rounds=5, dagger_episodes_per_task=20, dagger_iterations=20_000,
         iterations_per_epoch=500, stagewise_every_epochs=4, stagewise_episodes=10,
-        eval_episodes_per_task=100, eval_workers=16,
+        eval_episodes_per_task=100, eval_workers=16, max_stages=None, train_workers=4,
     )
     return {"ci": ci, "small": small, "paper": paper}
 

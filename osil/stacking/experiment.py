@@ -3,18 +3,21 @@ Final-state policies, evaluate them and the scripted Demo policy, compare with t
 
 Methods (section 5): ``bc`` = full demonstration (temporal dropout), behavioural cloning;
 ``dagger`` = full, DAgger; ``snapshot`` = stage-end frames, DAgger; ``final_state`` = last frame,
-DAgger. Every DAgger variant starts from BC pre-training with its own conditioning (``round 0``;
-``bc`` and ``dagger`` share it), then runs ``dagger_rounds`` rounds.
+DAgger; ``bc_discrete`` = ``bc`` with the discretised cross-entropy head (the head comparison).
+Every DAgger variant starts from BC pre-training with its own conditioning (``round 0``; ``bc``
+and ``dagger`` share it), then runs ``dagger_rounds`` rounds. ``train_workers > 1`` trains the
+methods in that many processes side by side (one BC pre-training stays in one process).
 
 Caching: checkpoints live in ``cache_dir()/stacking/policies/<hash>/`` where the hash covers the
-training-relevant config fields and the data config; ``<conditioning>_round<r>.pt`` is a
-:class:`osil.train.Trainer` checkpoint (resumes exactly), ``<conditioning>_round<r>_rollouts.pkl``
+training-relevant config fields and the data config; ``<conditioning>_<head>_round<r>.pt`` is a
+:class:`osil.train.Trainer` checkpoint (resumes exactly), ``<...>_round<r>_rollouts.pkl``
 the labelled DAgger rollouts of round r. Evaluation results are cached beside them. A checkpoint
 of another architecture or variant is refused with :class:`osil.train.CheckpointError`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -40,14 +43,15 @@ METHODS = {
     "dagger": {"conditioning": "full", "dagger": True},
     "snapshot": {"conditioning": "snapshot", "dagger": True},
     "final_state": {"conditioning": "final_state", "dagger": True},
+    "bc_discrete": {"conditioning": "full", "dagger": False, "action_head": "discrete"},
 }
 PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot",
-          "final_state": "Final state"}
+          "final_state": "Final state", "bc_discrete": "BC (CE head)"}
 _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
                  "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
                  "dagger_iterations", "iterations_per_epoch", "stagewise_every_epochs",
                  "stagewise_episodes", "ensemble", "pos_scale", "robot_scale", "grip_loss",
-                 "grip_switch_weight", "attention_init_scale", "seed")
+                 "grip_switch_weight", "attention_init_scale", "max_stages", "seed")
 
 
 # ------------------------------------------------------------------------------ data
@@ -63,10 +67,16 @@ class StackingData:
 def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
     dcfg = load_config("stacking_data", cfg.data_scale)
     lays = layouts_for(dcfg)
-    split_of = {task_name(lay): "train" for lay in lays["train"]}
-    split_of.update({task_name(lay): "test" for lay in lays["test"]})
-    return StackingData(load_dataset(dcfg, "train", progress), load_dataset(dcfg, "heldout",
-                        progress), split_of, dcfg)
+    keep = lambda lay: cfg.max_stages is None or len(lay.stages) <= cfg.max_stages  # noqa: E731
+    split_of = {task_name(lay): "train" for lay in lays["train"] if keep(lay)}
+    split_of.update({task_name(lay): "test" for lay in lays["test"] if keep(lay)})
+    if not split_of:
+        raise ValueError(f"max_stages={cfg.max_stages} leaves no task of the {cfg.data_scale!r} "
+                         "data: raise it or set None")
+    train, heldout = load_dataset(dcfg, "train", progress), load_dataset(dcfg, "heldout",
+                                                                         progress)
+    return StackingData({t: d for t, d in train.items() if t in split_of},
+                        {t: d for t, d in heldout.items() if t in split_of}, split_of, dcfg)
 
 
 # ------------------------------------------------------------------------------ training
@@ -76,7 +86,8 @@ def net_config(cfg: StackingConfig, method: str) -> StackingNetConfig:
         raise ValueError(f"unknown method {method!r}: choose one of {list(METHODS)}")
     return StackingNetConfig(
         D=cfg.D, heads=cfg.heads, nbr_heads=cfg.heads, hidden=tuple(cfg.hidden),
-        action_head=cfg.action_head, bins=tuple(cfg.bins), dropout_p=cfg.dropout_p,
+        action_head=METHODS[method].get("action_head", cfg.action_head), bins=tuple(cfg.bins),
+        dropout_p=cfg.dropout_p,
         conditioning=METHODS[method]["conditioning"], pos_scale=cfg.pos_scale,
         grip_loss=cfg.grip_loss, grip_switch_weight=cfg.grip_switch_weight,
         attention_init_scale=cfg.attention_init_scale, robot_scale=tuple(cfg.robot_scale),
@@ -98,8 +109,14 @@ def model_meta(cfg: StackingConfig, method: str, round_: int) -> dict:
             "net_config": config_dict(nc), "round": round_}
 
 
+def _stem(cfg: StackingConfig, method: str) -> str:
+    """File stem shared by the methods that share a training run (``bc`` and ``dagger``)."""
+    nc = net_config(cfg, method)
+    return f"{nc.conditioning}_{nc.action_head}"
+
+
 def checkpoint_path(cfg: StackingConfig, method: str, round_: int) -> Path:
-    return run_dir(cfg) / f"{METHODS[method]['conditioning']}_round{round_}.pt"
+    return run_dir(cfg) / f"{_stem(cfg, method)}_round{round_}.pt"
 
 
 def rounds_of(cfg: StackingConfig, method: str) -> int:
@@ -131,7 +148,7 @@ def train_method(
     torch.set_num_threads(cfg.torch_threads)
     data = data or load_data(cfg, progress)
     nc = net_config(cfg, method)
-    cond = nc.conditioning
+    cond = _stem(cfg, method) if nc.action_head != "continuous" else nc.conditioning  # seeds
     extra: dict = {}
     histories, dagger_rows = [], []
     offset, seconds = 0, 0.0
@@ -139,7 +156,7 @@ def train_method(
     net = None
     for r in range(rounds_of(cfg, method) + 1):
         if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
-            rpath = run_dir(cfg) / f"{cond}_round{r}_rollouts.pkl"
+            rpath = run_dir(cfg) / f"{_stem(cfg, method)}_round{r}_rollouts.pkl"
             if rpath.exists():
                 new, rows = _load_pickle(rpath)
             else:
@@ -233,12 +250,89 @@ class Results:
     trained: dict  # method -> TrainResult
 
 
+def _cost(cfg: StackingConfig, method: str) -> float:
+    """Rough relative cost of training + evaluating ``method`` (for balancing processes)."""
+    per_it = {"full": 1.0, "snapshot": 0.8, "final_state": 0.6}[METHODS[method]["conditioning"]]
+    its = cfg.bc_iterations + rounds_of(cfg, method) * (cfg.dagger_iterations
+                                                         + 0.3 * cfg.bc_iterations)
+    return per_it * its + 0.2 * cfg.bc_iterations  # + evaluation
+
+
+def training_groups(cfg: StackingConfig, methods: Sequence[str], n: int) -> list[list[str]]:
+    """``methods`` split into at most ``n`` groups of similar cost; methods sharing a training
+    run (``bc`` and ``dagger``: one BC pre-training) always share a group."""
+    runs: dict[str, list[str]] = {}
+    for m in methods:
+        runs.setdefault(_stem(cfg, m), []).append(m)
+    cost = {k: sum(_cost(cfg, m) for m in ms) - (len(ms) - 1) * cfg.bc_iterations
+            for k, ms in runs.items()}
+    groups: list[list[str]] = [[] for _ in range(max(1, min(n, len(runs))))]
+    load = [0.0] * len(groups)
+    for k in sorted(runs, key=lambda k: -cost[k]):  # longest first onto the lightest group
+        i = int(np.argmin(load))
+        groups[i] += sorted(runs[k], key=lambda m: rounds_of(cfg, m))
+        load[i] += cost[k]
+    return [g for g in groups if g]
+
+
+def _train_group(cfg: StackingConfig, methods: Sequence[str], log_path: str) -> None:
+    """Process body of ``run(train_workers > 1)``: train and evaluate ``methods`` (results land
+    in the cache, where the parent process finds them)."""
+    import sys
+
+    with open(log_path, "a", buffering=1) as log:
+        sys.stdout = sys.stderr = log
+        data = load_data(cfg, progress=False)
+        for m in methods:
+            tr = train_method(cfg, m, data, progress=True)
+            evaluate_method(cfg, m, tr.net, data, progress=True)
+            print(f"{m}: done ({tr.train_seconds / 60:.1f} min of training)", flush=True)
+
+
 def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for=None,
         progress: bool = True) -> Results:
-    """Train every method of ``cfg.methods`` (cached), evaluate them and the Demo policy."""
+    """Train every method of ``cfg.methods`` (cached), evaluate them and the Demo policy.
+
+    With ``cfg.train_workers > 1`` the methods train in that many processes at once
+    (:func:`training_groups`; their logs go to ``run_dir(cfg)/train_<i>.log``, and
+    ``callbacks_for`` is not called); this process evaluates the Demo policy meanwhile and then
+    loads everything from the cache.
+    """
+    import multiprocessing as mp
+
+    methods = list(methods or cfg.methods)
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}: choose from {list(METHODS)}")
     data = load_data(cfg, progress)
-    trained, evals = {}, [evaluate_demo(cfg, data, progress)]
-    for m in methods or cfg.methods:
+    if cfg.train_workers > 1:
+        groups = training_groups(cfg, methods, cfg.train_workers)
+        sub = dataclasses.replace(cfg, eval_workers=max(1, cfg.eval_workers // len(groups)))
+        ctx = mp.get_context("spawn")
+        procs = []
+        for i, g in enumerate(groups):
+            log = run_dir(cfg) / f"train_{i}.log"
+            p = ctx.Process(target=_train_group, args=(sub, g, str(log)), daemon=False)
+            p.start()
+            procs.append((p, g, log))
+            if progress:
+                print(f"process {i}: {', '.join(g)} (log: {log})", flush=True)
+        try:
+            evals = [evaluate_demo(sub, data, progress)]
+            for p, g, log in procs:
+                p.join()
+                if p.exitcode != 0:
+                    raise RuntimeError(f"training process for {g} failed (exit code "
+                                       f"{p.exitcode}); its log is {log}. Rerun to resume "
+                                       "from the last checkpoint.")
+        finally:
+            for p, _, _ in procs:
+                if p.is_alive():
+                    p.terminate()
+    else:
+        evals = [evaluate_demo(cfg, data, progress)]
+    trained = {}
+    for m in methods:
         trained[m] = train_method(cfg, m, data, callbacks_for, progress)
         evals.append(evaluate_method(cfg, m, trained[m].net, data, progress))
     return Results(pd.concat(evals, ignore_index=True), trained)
@@ -265,12 +359,15 @@ def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
     paper = reference.TABLE_3 if split == "train" else reference.TABLE_4
     t = EV.success_table(evals[evals["split"] == split], by=("stages", "method"))
     cols = {}
-    for m in [c for c in paper.columns if c in set(evals["method"])]:
-        if m in t.index.get_level_values("method"):
+    ours_methods = set(t.index.get_level_values("method"))
+    order = [m for m in [*PRETTY] if m in set(evals["method"])]
+    for m in order:
+        if m in ours_methods:
             sub = t.xs(m, level="method")
             cols[f"{m} ours"] = 100 * sub["success"]
             cols[f"{m} n"] = sub["episodes"]
-        cols[f"{m} paper"] = paper[m]
+        if m in paper.columns:
+            cols[f"{m} paper"] = paper[m]
     out = pd.DataFrame(cols).rename_axis("stages")
     ours = sorted(set(t.index.get_level_values("stages")))
     return out.loc[[s for s in out.index if s in ours]]  # the stage counts we evaluated
@@ -279,8 +376,10 @@ def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
 def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
     """Outcome classes (%) by stages for ``method`` beside the paper's Tables 7-11."""
     ours = EV.outcome_breakdown(evals[evals["method"] == method])
-    paper = reference.BREAKDOWN_TABLES[method]
     ours = ours.rename(columns={c: f"{c} ours" for c in ours.columns if c != "episodes"})
+    if method not in reference.BREAKDOWN_TABLES:  # our extra variants have no paper table
+        return ours
+    paper = reference.BREAKDOWN_TABLES[method]
     return ours.join(paper.add_suffix(" paper"), how="left")
 
 
@@ -288,7 +387,7 @@ __all__ = [
     "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "beside_paper",
     "breakdown_beside_paper", "checkpoint_path", "evaluate_demo", "evaluate_method",
     "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
-    "success_by_stages", "train_method",
+    "success_by_stages", "train_method", "training_groups",
 ]
 
 
@@ -302,7 +401,7 @@ def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool
     ax = ax or plt.subplots(figsize=(7, 3.5))[1]
     t = rates_long(evals)
     t = t[t["split"] == split]
-    order = [m for m in ["demo", "dagger", "bc", "snapshot", "final_state"]
+    order = [m for m in ["demo", "dagger", "bc", "snapshot", "final_state", "bc_discrete"]
              if m in set(t["method"])]
     stages = sorted(t["stages"].unique())
     ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
