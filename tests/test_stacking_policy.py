@@ -180,8 +180,9 @@ def test_dagger_aggregates_labelled_states(real_demos):
     net = net_for(real_demos)
     new, rows = DG.collect_rollouts(net, real_demos, 1, seed=3, copies=2, batch_envs=1)
     (roll,) = new["ab_c"]
-    T = roll.num_steps
-    assert T == rows[0]["steps"] > 0 and roll.obs["block_rel"].shape[0] == T + 1
+    T = roll.num_steps  # distinct states only
+    assert 0 < T <= rows[0]["steps"] == roll.attrs["steps_visited"]
+    assert roll.obs["block_rel"].shape[0] == T + 1 and len(roll.extras["actions_clean"]) == T
     labeller = ScriptedPolicy.for_env(load("ab c", seed=0))
     for t in (0, T // 2, T - 1):
         obs = {k: v[t] for k, v in roll.obs.items()}
@@ -194,6 +195,28 @@ def test_dagger_aggregates_labelled_states(real_demos):
     rollout_obs = {roll.obs["block_rel"][t].tobytes() for t in range(T)}
     hits = sum(o.tobytes() in rollout_obs for b in seen for o in b.obs["block_rel"])
     assert hits > 0  # pairs are drawn from the aggregated rollouts too
+
+
+def test_rollouts_keep_each_distinct_state_once():
+    rng = np.random.default_rng(0)
+    moving = np.cumsum(rng.normal(0, 0.01, (6, 2, 3)), axis=0)  # (6, N=2, 3) 1 cm steps
+    rel = np.concatenate([moving, np.repeat(moving[-1:], 5, 0) + 1e-4])  # then 5 stalled steps
+    grip = np.tile([0.085, 1.0], (len(rel), 1))
+    grip[-1, 1] = -1.0  # the grip command flips on the very last step: a new state
+    obs = {"block_rel": np.concatenate([rel, rel[-1:]]), "gripper_state":
+           np.concatenate([grip, grip[-1:]])}  # T + 1 frames
+    T = len(rel)
+    keep = DG.distinct_steps(obs, T)
+    assert keep.tolist() == [0, 1, 2, 3, 4, 5, T - 1]
+    labels = rng.uniform(-1, 1, (T, 4))
+    row = {"trajectory": {"observations": obs, "actions": labels * 0.5, "labels": labels},
+           "layout": "ab c", "outcome": "recoverable failure", "success": False, "seed": 1,
+           "steps": T}
+    d = DG.rollout_to_demo(row, (21, 21, 21, 2))
+    assert d.num_steps == len(keep) and d.attrs["steps_visited"] == T
+    np.testing.assert_allclose(d.extras["actions_clean"], labels[keep], rtol=1e-6)
+    np.testing.assert_allclose(d.obs["block_rel"][:-1], obs["block_rel"][keep], rtol=1e-6)
+    np.testing.assert_allclose(d.obs["block_rel"][-1], obs["block_rel"][T], rtol=1e-6)
 
 
 def test_config_preprocessing_and_loss_options_reach_the_network():
@@ -220,3 +243,72 @@ def test_loss_fn_weights_grip_switching_samples():
     weighted.load_state_dict(plain.state_dict())
     a, b = loss_fn(plain, batch).item(), loss_fn(weighted, batch).item()
     assert a != pytest.approx(b, rel=1e-4)
+
+
+# ------------------------------------------------------------------------------ experiment
+
+def test_training_groups_keep_a_shared_pretraining_together():
+    from osil.config import load_config
+
+    cfg = load_config("stacking", "small")
+    methods = list(cfg.methods)
+    for n in (1, 2, 3, 10):
+        groups = X.training_groups(cfg, methods, n)
+        assert sorted(m for g in groups for m in g) == sorted(methods)  # each exactly once
+        assert len(groups) == min(n, 4)  # bc + dagger share one run: 4 runs for 5 methods
+        (with_bc,) = [g for g in groups if "bc" in g]
+        assert "dagger" in with_bc and with_bc.index("bc") < with_bc.index("dagger")
+    # the heads differ, so bc_discrete is its own run with its own files
+    assert X.net_config(cfg, "bc_discrete").action_head == "discrete"
+    assert X.net_config(cfg, "bc").action_head == cfg.action_head == "continuous"
+    paths = {m: X.checkpoint_path(cfg, m, 0) for m in methods}
+    assert paths["bc"] == paths["dagger"]
+    assert len(set(paths.values())) == 4
+    with pytest.raises(ValueError, match="unknown method"):
+        X.run(cfg, methods=["bc", "dagr"])
+
+
+def test_max_stages_keeps_only_the_short_tasks(monkeypatch):
+    import dataclasses
+
+    from osil.config import load_config
+    from osil.stacking.dataset import layouts_for, task_name
+
+    cfg = load_config("stacking", "ci")
+    lays = layouts_for(load_config("stacking_data", cfg.data_scale))
+    stages = {task_name(lay): len(lay.stages) for split in lays.values() for lay in split}
+    assert set(stages.values()) == {1, 2}
+    fake = lambda dcfg, split, progress=True: dict.fromkeys(stages, [])  # noqa: E731
+    monkeypatch.setattr(X, "load_dataset", fake)
+    assert set(X.load_data(cfg).heldout) == set(stages)
+    short = X.load_data(dataclasses.replace(cfg, max_stages=1))
+    assert set(short.heldout) == set(short.train) == {t for t, s in stages.items() if s == 1}
+    assert set(short.split_of.values()) == {"train"}  # the ci test tasks all have 2 stages
+    with pytest.raises(ValueError, match="max_stages=0 leaves no task"):
+        X.load_data(dataclasses.replace(cfg, max_stages=0))
+
+
+@pytest.mark.slow
+def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch):
+    """Same seed, same numbers, whether the methods train in this process or in two."""
+    import dataclasses
+    import shutil
+
+    import pandas as pd
+
+    from osil.config import load_config
+
+    cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1)
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
+    results = {}
+    for n in (1, 2):
+        for d in (tmp_path / "cache" / "stacking" / "policies").glob("*"):
+            shutil.rmtree(d)  # keep the collected data, retrain every policy
+        results[n] = X.run(dataclasses.replace(cfg, train_workers=n), progress=False)
+    cols = ["method", "task", "episode", "split", "stages", "outcome", "success", "steps"]
+    ev = {n: r.evaluations[cols].sort_values(cols[:3]).reset_index(drop=True)
+          for n, r in results.items()}
+    pd.testing.assert_frame_equal(ev[1], ev[2])
+    for m in cfg.methods:
+        np.testing.assert_allclose(results[1].trained[m].history["loss"],
+                                   results[2].trained[m].history["loss"], rtol=1e-6)

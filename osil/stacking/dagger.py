@@ -7,6 +7,13 @@ rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the p
 ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the earlier
 rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
 conditioning on expert demonstrations (:class:`osil.stacking.policy.PairSampler` ``extra``).
+
+Each distinct visited state is kept once (:func:`distinct_steps`): a policy that stalls repeats
+one state for the rest of the episode (measured: 87 of 240 round-1 rollouts timed out, most of
+their ~100 remaining steps in one state a centimetre beside the grasp point, labelled "lift").
+Aggregated as they are, those copies made ~5% of all training pairs one point right next to the
+expert's "close the gripper" states, and the stage-wise success of the Snapshot policy fell from
+78% to 25% in one round (n = 60 each). Once per distinct state is the set DAgger means.
 """
 
 from __future__ import annotations
@@ -19,22 +26,45 @@ from osil.data.hdf5 import Demo as StoredDemo
 from osil.stacking.actions import discretise
 from osil.stacking.evaluation import NetSpec, make_episodes, run_episodes
 
+# A new state: some block moved by 1 mm relative to the gripper, the fingers by 1 mm, or the
+# grip command flipped (the network's inputs; mm is below what the policy resolves anyway).
+_MIN_STATE_CHANGE = 1e-3
+
+
+def distinct_steps(observations: Mapping[str, np.ndarray], num_steps: int,
+                   tol: float = _MIN_STATE_CHANGE) -> np.ndarray:
+    """Indices of the steps ``0..num_steps-1`` whose state (``block_rel``, ``gripper_state``)
+    differs by more than ``tol`` (max abs) from the last kept step; step 0 is always kept."""
+    rel = np.asarray(observations["block_rel"][:num_steps], np.float64)  # (T, N, 3)
+    grip = np.asarray(observations["gripper_state"][:num_steps], np.float64)  # (T, 2)
+    keep, last = [0], 0
+    for t in range(1, num_steps):
+        if (np.abs(rel[t] - rel[last]).max() > tol or np.abs(grip[t] - grip[last]).max() > tol):
+            keep.append(t)
+            last = t
+    return np.asarray(keep, np.int64)
+
 
 def rollout_to_demo(row: dict, bins: Sequence[int]) -> StoredDemo:
-    """A recorded episode row (``run_lockstep(record=True)``) as a labelled Demo."""
+    """A recorded episode row (``run_lockstep(record=True)``) as a labelled Demo of its distinct
+    states (:func:`distinct_steps`; ``obs`` keeps its final frame after them)."""
     tr = row["trajectory"]
-    labels = tr["labels"]
+    T = len(tr["actions"])
+    keep = distinct_steps(tr["observations"], T)
+    labels = np.asarray(tr["labels"])[keep]
     ends = row.get("stage_ends") or []
     return StoredDemo(
-        obs={k: np.asarray(v, np.float32) for k, v in tr["observations"].items()},
-        actions=np.asarray(tr["actions"], np.float32),
+        obs={k: np.asarray(v, np.float32)[np.append(keep, T)]
+             for k, v in tr["observations"].items()},
+        actions=np.asarray(tr["actions"], np.float32)[keep],
         extras={
             "actions_clean": labels.astype(np.float32),
             "actions_discrete": discretise(labels, bins).astype(np.int16),
             "stage_ends": np.asarray(ends, np.int32),
         },
         attrs={"layout": row["layout"], "outcome": row["outcome"],
-               "success": bool(row["success"]), "source": "dagger", "seed": int(row["seed"])},
+               "success": bool(row["success"]), "source": "dagger", "seed": int(row["seed"]),
+               "steps_visited": T},
     )
 
 
@@ -83,4 +113,5 @@ def num_pairs(demos: Mapping[str, Sequence[StoredDemo]]) -> int:
     return int(sum(d.num_steps for ds in demos.values() for d in ds))
 
 
-__all__ = ["aggregate", "collect_rollouts", "num_pairs", "rollout_to_demo", "rows_to_demos"]
+__all__ = ["aggregate", "collect_rollouts", "distinct_steps", "num_pairs", "rollout_to_demo",
+           "rows_to_demos"]
