@@ -166,6 +166,17 @@ def test_harness_scripted_succeeds_and_do_nothing_times_out(real_demos):
     assert t.loc[("train", 1), "episodes"] == 2 and t.loc[("train", 1), "success"] == 1.0
 
 
+@pytest.mark.slow
+def test_workers_deal_episodes_round_robin_and_keep_their_order(real_demos):
+    demos = {**real_demos, "abc": [layout_demo("abc", 0)]}
+    eps = EV.make_episodes(demos, 3, seed=0)  # sorted by task: 3 x ab_c, then 3 x abc
+    one, _ = EV.run_episodes(EV.ScriptedSpec(0.1), eps, workers=1, batch_envs=2)
+    two, stats = EV.run_episodes(EV.ScriptedSpec(0.1), eps, workers=2, batch_envs=2)
+    key = ["task", "episode", "seed", "outcome", "steps"]
+    assert [[r[k] for k in key] for r in two] == [[r[k] for k in key] for r in one]
+    assert [r["task"] for r in two] == ["ab_c"] * 3 + ["abc"] * 3 and stats["episodes"] == 6
+
+
 def test_stagewise_starts_at_a_stage_and_runs_one(real_demos):
     demos = {"abc": [layout_demo("abc", 0)]}
     df = EV.evaluate_stagewise(EV.ScriptedSpec(0.0), demos, 1, seed=0)

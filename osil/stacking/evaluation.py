@@ -7,7 +7,7 @@
   for the actions of all of them in ONE call (for a learned policy one network forward); a
   finished environment is refilled with the next episode. Environments are reused per layout
   (reseeded, so an episode is the same as in a fresh environment).
-* Workers: the episode list is cut into contiguous chunks run by a spawn pool
+* Workers: the episode list is dealt round-robin into one chunk per worker, run by a spawn pool
   (:func:`osil.stacking.dataset.run_jobs`); policies travel as picklable specs
   (:class:`NetSpec`, :class:`ScriptedSpec`, :class:`ZeroSpec`).
 * Every episode's outcome class is kept (``osil.stacking.outcomes.Outcome`` values: success,
@@ -248,22 +248,26 @@ def _run_job(job: dict) -> tuple[list[dict], dict]:
 def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: int = 16,
                  record: bool = False, progress: bool = False, threads: int = 1,
                  ) -> tuple[pd.DataFrame | list[dict], dict]:
-    """Run ``episodes`` with the policy ``spec`` over ``workers`` processes (contiguous chunks;
+    """Run ``episodes`` with the policy ``spec`` over ``workers`` processes (round-robin chunks;
     results in episode order). Returns (rows, summed timing stats incl. ``wall_s``)."""
     tic = time.perf_counter()
     n = len(episodes)
     chunks = max(1, min(n, workers))
-    bounds = np.linspace(0, n, chunks + 1).astype(int)
-    jobs = [{"spec": spec, "episodes": episodes[a:b], "batch_envs": batch_envs,
-             "record": record, "threads": threads}
-            for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+    # Round-robin chunks: every worker gets the same mix of short and long tasks (the list is
+    # sorted by task, so contiguous chunks left one worker with all the long episodes).
+    order = [list(range(i, n, chunks)) for i in range(chunks)]
+    jobs = [{"spec": spec, "episodes": [episodes[i] for i in idx], "batch_envs": batch_envs,
+             "record": record, "threads": threads} for idx in order if idx]
     if workers <= 1:
         torch_threads = torch.get_num_threads()
         results = [_run_job(j) for j in jobs]
         torch.set_num_threads(torch_threads)
     else:
         results = run_jobs(_run_job, jobs, workers, progress)
-    rows = [r for chunk, _ in results for r in chunk]
+    rows = [None] * n
+    for idx, (chunk, _) in zip(order, results):
+        for i, r in zip(idx, chunk):
+            rows[i] = r  # back in episode order
     stats = {k: sum(s[k] for _, s in results) for k in ("policy_s", "env_s", "steps", "calls")}
     stats["wall_s"] = time.perf_counter() - tic
     stats["episodes"] = n
