@@ -185,7 +185,7 @@ def test_stagewise_starts_at_a_stage_and_runs_one(real_demos):
 
 
 def test_dagger_aggregates_labelled_states(real_demos):
-    from osil.stacking.demonstrator import ScriptedPolicy
+    from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy
     from osil.stacking.task import load
 
     net = net_for(real_demos)
@@ -194,7 +194,7 @@ def test_dagger_aggregates_labelled_states(real_demos):
     T = roll.num_steps  # distinct states only
     assert 0 < T <= rows[0]["steps"] == roll.attrs["steps_visited"]
     assert roll.obs["block_rel"].shape[0] == T + 1 and len(roll.extras["actions_clean"]) == T
-    labeller = ScriptedPolicy.for_env(load("ab c", seed=0))
+    labeller = ScriptedPolicy.for_env(load("ab c", seed=0), params=LABELLER_PARAMS)
     for t in (0, T // 2, T - 1):
         obs = {k: v[t] for k, v in roll.obs.items()}
         np.testing.assert_allclose(roll.extras["actions_clean"][t], labeller.act(obs))
@@ -206,6 +206,28 @@ def test_dagger_aggregates_labelled_states(real_demos):
     rollout_obs = {roll.obs["block_rel"][t].tobytes() for t in range(T)}
     hits = sum(o.tobytes() in rollout_obs for b in seen for o in b.obs["block_rel"])
     assert hits > 0  # pairs are drawn from the aggregated rollouts too
+
+
+@pytest.mark.slow
+def test_the_dagger_labeller_stacks_and_recentres_where_the_demonstrator_rises():
+    from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    for seed in range(3):  # as a policy (with collection noise) it still stacks
+        env = load("ab c", seed=seed)
+        pol = ScriptedPolicy.for_env(env, params=LABELLER_PARAMS, noise_std=0.1,
+                                     rng=np.random.default_rng(seed))
+        assert run_episode(env, pol, np.random.default_rng(seed))["success"]
+    env = load("ab c", seed=0)
+    obs = {k: np.asarray(v) for k, v in env.reset().observation.items()}
+    demo, lab = ScriptedPolicy.for_env(env), ScriptedPolicy.for_env(env, params=LABELLER_PARAMS)
+    # put the gripper 1.5 cm beside a's grasp point, low, fingers open
+    src = obs["block_pos"][0]
+    obs["gripper_pos"] = src + np.array([0.0, 0.015, 0.008])
+    obs["block_rel"] = obs["block_pos"] - obs["gripper_pos"]
+    assert demo.phase(obs) == "rise" and lab.phase(obs) == "recenter"
+    a = lab.act(obs)
+    assert a[2] == 0.0 and a[1] < 0 and a[3] > 0  # slide back towards the block, fingers open
 
 
 def test_rollouts_keep_each_distinct_state_once():

@@ -2,10 +2,11 @@
 
 One round: roll the current policy out on the training tasks, each episode conditioned on a
 training demonstration of its task; label every visited state with the scripted demonstrator's
-noise-free action (``ScriptedPolicy.act``, computed from the observation alone); store each
-rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the policy did,
-``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the earlier
-rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
+noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: it recentres in place where
+the collection demonstrator would rise and come back; computed from the observation alone);
+store each rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the policy
+did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the
+earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
 conditioning on expert demonstrations (:class:`osil.stacking.policy.PairSampler` ``extra``).
 
 Each distinct visited state is kept once (:func:`distinct_steps`): a policy that stalls repeats

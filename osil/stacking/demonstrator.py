@@ -13,7 +13,8 @@ label any state a learned policy reaches (DAgger).  Each call:
 
    * **approach**: fingers open; rise to the travel height (fingertips above every block
      top plus ``clearance``) before moving sideways, move above the source block, descend
-     to grasp height once aligned;
+     to grasp height once aligned; a gripper already within ``recenter_tol`` of the grasp
+     point (open fingers) slides over it in place instead (**recenter**);
    * **grasp**: aligned at grasp height -> close; keep closing while the block is between
      the pads and the fingers have not reached it;
    * **carry**: holding the source block: rise until its bottom clears every other block,
@@ -68,6 +69,9 @@ class DemoParams:
     gain: float = 0.6  # fraction of the position error commanded per control step
     clearance: float = 0.03  # vertical margin above block tops while travelling
     align_tol: float = 0.01  # xy error below which the gripper may descend
+    recenter_tol: float = 0.0  # > 0: open fingers this close (xy) to the grasp point, below
+    # the travel height, slide over it in place instead of rising (the DAgger labeller's
+    # LABELLER_PARAMS; 0 for collection, so that datasets stay as collected)
     grasp_tol_xy: float = 0.005  # xy error to start closing
     grasp_tol_z: float = 0.006  # z error to start closing
     grasp_z_offset: float = 0.008  # grip site above the block centre at grasp (tips clear)
@@ -82,6 +86,15 @@ class DemoParams:
     retreat_open: float = 0.03  # opening beyond the block width before rising off a block
     retreat_height: float = 0.08  # rise this far above the tallest block when done
     contact_noise_scale: float = 0.3  # collection noise factor in CONTACT_PHASES
+
+
+# The DAgger labeller (osil.stacking.evaluation, record=True): the demonstrator, except that a
+# gripper 1-2 cm off the grasp point below the travel height recentres in place. Without it the
+# label jumps from "descend and close" to "rise to the travel height" at 1 cm; a policy whose
+# precision is about 1 cm was taught to rise over and over (measured: Snapshot stage-wise success
+# 78% -> 8% after one DAgger round, n = 60). Relabelling the small datasets with it changes 971 of
+# 162 215 expert steps (0.6%).
+LABELLER_PARAMS = DemoParams(recenter_tol=0.02)
 
 
 class ScriptedPolicy:
@@ -263,7 +276,13 @@ class ScriptedPolicy:
         action[3] = 1.0
         travel = tops.max() + FINGERTIP_BELOW_SITE + prm.clearance
         if dxy > prm.align_tol:
-            if g[2] < travel - 0.01:
+            low = g[2] < travel - 0.01
+            if low and dxy <= prm.recenter_tol and opening >= size + 0.5 * prm.open_margin:
+                # near the grasp point with the fingers open (a policy a little off): slide
+                # over it at this height rather than rising to the travel height and back
+                action[:3] = self._move(np.array([e[0], e[1], 0.0]))
+                return action, "recenter"
+            if low:
                 action[:3] = self._move(np.array([0.0, 0.0, travel + 0.01 - g[2]]))
                 return action, "rise"
             action[:3] = self._move(np.array([e[0], e[1], travel - g[2]]))

@@ -144,7 +144,7 @@ def run_lockstep(
 
     Returns (rows in episode order, timing stats: ``policy_s``, ``env_s``, ``steps``, ``calls``).
     """
-    from osil.stacking.demonstrator import ScriptedPolicy
+    from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy
 
     pending = list(range(len(episodes)))[::-1]
     free_envs: dict[str, list] = {}
@@ -171,7 +171,7 @@ def run_lockstep(
         if record:
             st["obs"] = [ts.observation]
             st["actions"] = []
-            st["labeller"] = ScriptedPolicy.for_env(env)
+            st["labeller"] = ScriptedPolicy.for_env(env, params=LABELLER_PARAMS)
         slots[slot] = st
         actor.begin(slot, e, env, ep)
 
