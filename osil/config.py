@@ -266,11 +266,13 @@ class StackingConfig:
 
     data_scale: str = "small"
     """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
-    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_discrete")
+    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_discrete",
+                                "snapshot_bc", "final_state_bc")
     """Variants: ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
     ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger),
     ``bc_discrete`` (``bc`` with the discretised cross-entropy head, whatever ``action_head``
-    says: the measurement behind the default head)."""
+    says: the measurement behind the default head), ``snapshot_bc`` / ``final_state_bc`` (the
+    BC pre-training of ``snapshot`` / ``final_state`` evaluated on its own; no extra training)."""
     max_stages: int | None = None
     """Train and evaluate only on the data's tasks with at most this many stages (None: all).
     The ``small`` preset uses 2 so that its budget is spent on the stage counts it can learn."""

@@ -3,7 +3,9 @@ Final-state policies, evaluate them and the scripted Demo policy, compare with t
 
 Methods (section 5): ``bc`` = full demonstration (temporal dropout), behavioural cloning;
 ``dagger`` = full, DAgger; ``snapshot`` = stage-end frames, DAgger; ``final_state`` = last frame,
-DAgger; ``bc_discrete`` = ``bc`` with the discretised cross-entropy head (the head comparison).
+DAgger; ``bc_discrete`` = ``bc`` with the discretised cross-entropy head (the head comparison);
+``snapshot_bc`` / ``final_state_bc`` = the BC pre-training of ``snapshot`` / ``final_state`` (their
+round 0, evaluated as a policy of its own: what DAgger changed).
 Every DAgger variant starts from BC pre-training with its own conditioning (``round 0``; ``bc``
 and ``dagger`` share it), then runs ``dagger_rounds`` rounds. ``train_workers > 1`` trains the
 methods in that many processes side by side (one BC pre-training stays in one process).
@@ -44,9 +46,12 @@ METHODS = {
     "snapshot": {"conditioning": "snapshot", "dagger": True},
     "final_state": {"conditioning": "final_state", "dagger": True},
     "bc_discrete": {"conditioning": "full", "dagger": False, "action_head": "discrete"},
+    "snapshot_bc": {"conditioning": "snapshot", "dagger": False},
+    "final_state_bc": {"conditioning": "final_state", "dagger": False},
 }
 PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot",
-          "final_state": "Final state", "bc_discrete": "BC (CE head)"}
+          "final_state": "Final state", "bc_discrete": "BC (CE head)",
+          "snapshot_bc": "Snapshot (BC)", "final_state_bc": "Final state (BC)"}
 _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
                  "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
                  "dagger_iterations", "iterations_per_epoch", "stagewise_every_epochs",
@@ -401,8 +406,7 @@ def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool
     ax = ax or plt.subplots(figsize=(7, 3.5))[1]
     t = rates_long(evals)
     t = t[t["split"] == split]
-    order = [m for m in ["demo", "dagger", "bc", "snapshot", "final_state", "bc_discrete"]
-             if m in set(t["method"])]
+    order = [m for m in PRETTY if m in set(t["method"])]
     stages = sorted(t["stages"].unique())
     ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
     width = 0.8 / max(1, len(order))
