@@ -22,6 +22,7 @@
 from __future__ import annotations
 
 import time
+from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -148,6 +149,14 @@ def run_lockstep(
 
     pending = list(range(len(episodes)))[::-1]
     free_envs: dict[str, list] = {}
+    # episodes of each layout not yet started: an environment whose layout has none left is
+    # closed, not pooled (an evaluation over 36 layouts held ~500 environments, 10-13 GB, before)
+    left = Counter(ep["layout"] for ep in episodes)
+
+    def _close(env) -> None:
+        close = getattr(env, "close", None)
+        if close is not None:
+            close()
     slots: dict[int, dict] = {}  # slot -> state
     rows: list[dict | None] = [None] * len(episodes)
     stats = {"policy_s": 0.0, "env_s": 0.0, "steps": 0, "calls": 0}
@@ -157,11 +166,15 @@ def run_lockstep(
         ep = episodes[e]
         k = int(ep.get("start_stage", 0))
         pool = free_envs.setdefault(ep["layout"], [])
+        left[ep["layout"]] -= 1
         if pool:
             env = pool.pop()
             env.random_state.seed(int(ep["seed"]) % (2**32))
         else:
             env = _new_env(ep["layout"], int(ep["seed"]) % (2**32), k)
+        if not left[ep["layout"]]:
+            while pool:
+                _close(pool.pop())
         env.task.set_start_stage(k)
         ts = env.reset()
         task = env.task
@@ -201,7 +214,10 @@ def run_lockstep(
                 "labels": np.asarray(labels, np.float32).reshape(-1, 4),
             }
         rows[st["e"]] = row
-        free_envs.setdefault(ep["layout"], []).append(env)
+        if left[ep["layout"]]:
+            free_envs.setdefault(ep["layout"], []).append(env)
+        else:
+            _close(env)
 
     for slot in range(min(batch_envs, len(pending))):
         start(slot)
