@@ -414,7 +414,8 @@ def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool
         sub = t[t["method"] == m].set_index("stages").reindex(stages)
         x = np.arange(len(stages)) + (i - (len(order) - 1) / 2) * width
         y = 100 * sub["success"].to_numpy()
-        err = np.vstack([y - 100 * sub["ci_low"].to_numpy(), 100 * sub["ci_high"].to_numpy() - y])
+        err = np.clip(np.vstack([y - 100 * sub["ci_low"].to_numpy(),
+                                 100 * sub["ci_high"].to_numpy() - y]), 0, None)  # fp noise at 0/1
         ax.bar(x, y, width, yerr=err, capsize=2, label=PRETTY[m],
                color=plt.cm.viridis(i / max(1, len(order) - 1)))
         if paper and m in ref.columns:
