@@ -403,6 +403,8 @@ def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool
     95% intervals; the paper's values as black ticks when ``paper``."""
     import matplotlib.pyplot as plt
 
+    from osil.plotting import interval_errorbars
+
     ax = ax or plt.subplots(figsize=(7, 3.5))[1]
     t = rates_long(evals)
     t = t[t["split"] == split]
@@ -414,8 +416,7 @@ def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool
         sub = t[t["method"] == m].set_index("stages").reindex(stages)
         x = np.arange(len(stages)) + (i - (len(order) - 1) / 2) * width
         y = 100 * sub["success"].to_numpy()
-        err = np.clip(np.vstack([y - 100 * sub["ci_low"].to_numpy(),
-                                 100 * sub["ci_high"].to_numpy() - y]), 0, None)  # fp noise at 0/1
+        err = interval_errorbars(sub["success"], sub["ci_low"], sub["ci_high"])
         ax.bar(x, y, width, yerr=err, capsize=2, label=PRETTY[m],
                color=plt.cm.viridis(i / max(1, len(order) - 1)))
         if paper and m in ref.columns:
