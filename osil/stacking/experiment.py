@@ -257,7 +257,8 @@ class Results:
 
 def _cost(cfg: StackingConfig, method: str) -> float:
     """Rough relative cost of training + evaluating ``method`` (for balancing processes)."""
-    per_it = {"full": 1.0, "snapshot": 0.8, "final_state": 0.6}[METHODS[method]["conditioning"]]
+    # measured ms per iteration at small (1 thread): full 75, snapshot 70, final_state 69
+    per_it = {"full": 1.0, "snapshot": 0.93, "final_state": 0.92}[METHODS[method]["conditioning"]]
     its = cfg.bc_iterations + rounds_of(cfg, method) * (cfg.dagger_iterations
                                                          + 0.3 * cfg.bc_iterations)
     return per_it * its + 0.2 * cfg.bc_iterations  # + evaluation
