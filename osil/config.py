@@ -340,12 +340,13 @@ class StackingConfig:
 
 def _stacking_presets() -> dict[str, StackingConfig]:
     # small: sized for ~1.5-2 h of notebook 03 on 2 cores, by measurement (2026-12-13, 1
-    # thread): 69-75 ms per iteration for every conditioning on the <= 2-stage tasks; BC alone
-    # on ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations,
-    # so the old 3000 iterations could not learn. Two processes train side by side: (bc, dagger,
-    # bc_discrete) and (snapshot, final_state), ~60-80 min each incl. evaluation (20 episodes per
-    # task: >= 100 per stage count and split; ~10 min per policy on one worker). One DAgger round
-    # (of 5k iterations, ~9 min with its rollouts) is what the 2-hour budget leaves.
+    # thread): 69-81 ms per iteration for every conditioning and head on the <= 2-stage tasks;
+    # BC alone on ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k
+    # iterations, so the old 3000 iterations could not learn. Two processes train side by
+    # side: (bc, dagger, bc_discrete) and (snapshot, final_state), ~60-80 min each incl.
+    # evaluation (20 episodes per task: >= 100 per stage count and split; ~5 min per policy on
+    # one worker). One DAgger round (5k iterations, ~9 min with its rollouts) is what the
+    # 2-hour budget leaves.
     small = StackingConfig(
         max_stages=2, bc_iterations=15_000, dagger_rounds=1, dagger_iterations=5_000,
         stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2,

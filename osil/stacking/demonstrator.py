@@ -90,9 +90,10 @@ class DemoParams:
 
 # The DAgger labeller (osil.stacking.evaluation, record=True): the demonstrator, except that a
 # gripper 1-2 cm off the grasp point below the travel height recentres in place. Without it the
-# label jumps from "descend and close" to "rise to the travel height" at 1 cm; a policy whose
-# precision is about 1 cm was taught to rise over and over (measured: Snapshot stage-wise success
-# 78% -> 8% after one DAgger round, n = 60). Relabelling the small datasets with it changes 971 of
+# label jumps from "descend and close" to "rise to the travel height" at 1 cm, which a policy of
+# about 1 cm precision cannot resolve. Measured (Snapshot stage-wise success after one DAgger
+# round, n = 60, from 78% before it): 8% without this, 13% with it -- NOT a fix; the README's
+# stacking results say what is left. Relabelling the small datasets with it changes 971 of
 # 162 215 expert steps (0.6%).
 LABELLER_PARAMS = DemoParams(recenter_tol=0.02)
 
