@@ -1,6 +1,6 @@
 """Speed of the block-stacking policy: training, acting, batched evaluation (one run, ratios).
 
-    python benchmarks/stacking_policy.py [--iters 5] [--episodes 64]
+    python benchmarks/stacking_policy.py [--iters 5] [--episodes 256]
 
 Prints, measured in this run:
 
@@ -105,7 +105,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--iters", type=int, default=5, help="timed training iterations")
     p.add_argument("--reps", type=int, default=20, help="timed acting calls")
-    p.add_argument("--episodes", type=int, default=64,
+    p.add_argument("--episodes", type=int, default=256,
                    help="evaluation episodes (enough to amortise worker start-up)")
     args = p.parse_args(argv)
 

@@ -289,7 +289,10 @@ class StackingConfig:
     bins: tuple[int, ...] = (11, 11, 11, 2)
     """Bins per action dimension of the discrete head."""
     dropout_p: float = 0.95
-    """Temporal dropout: share of demonstration steps thrown away (section 4.1)."""
+    """Temporal dropout: share of demonstration steps thrown away (section 4.1; only the
+    full-demonstration variants read it). The ``small`` preset uses 0.8: our demonstrations are
+    recorded at the control rate (~50 steps a stage), where 0.95 keeps 3 frames of a one-stage
+    demonstration (0.8 keeps 10)."""
     batch_tasks: int = 8
     """Conditioning demonstrations (tasks drawn with replacement) per batch."""
     pairs_per_demo: int = 8
@@ -302,6 +305,12 @@ class StackingConfig:
     """Rollouts per training task per DAgger round."""
     dagger_iterations: int = 1500
     """Training iterations per DAgger round."""
+    dagger_beta: float = 0.5
+    """DAgger's mixture policy (Ross et al. 2011): in round r's rollouts each step executes the
+    scripted labeller's action instead of the policy's with probability ``dagger_beta ** r``
+    (0: the policy alone). Measured (Snapshot, one round of 5k iterations from the same BC
+    checkpoint, stage-wise success on stages 1 / 2, n = 60 / 40): 0 gave 35% / 2.5%, 0.5 gave
+    100% / 27.5%, against 78% / 27.5% before the round."""
     iterations_per_epoch: int = 100
     """Iterations per epoch (one history row; checkpoints every epoch)."""
     stagewise_every_epochs: int = 10
@@ -346,10 +355,12 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # side: (bc, dagger, bc_discrete) and (snapshot, final_state), ~60-80 min each incl.
     # evaluation (20 episodes per task: >= 100 per stage count and split; ~5 min per policy on
     # one worker). One DAgger round (5k iterations, ~9 min with its rollouts) is what the
-    # 2-hour budget leaves.
+    # 2-hour budget leaves. Temporal dropout 0.8, not the paper's 0.95 (see dropout_p): BC on
+    # the full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40 stage-2
+    # episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
     small = StackingConfig(
         max_stages=2, bc_iterations=15_000, dagger_rounds=1, dagger_iterations=5_000,
-        stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2,
+        stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2, dropout_p=0.8,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
@@ -360,6 +371,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     )
     paper = dataclasses.replace(
         small, data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64, bc_iterations=100_000,
+        dropout_p=0.95,
         dagger_rounds=5, dagger_episodes_per_task=20, dagger_iterations=20_000,
         iterations_per_epoch=500, stagewise_every_epochs=4, stagewise_episodes=10,
         eval_episodes_per_task=100, eval_workers=16, max_stages=None, train_workers=4,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -209,7 +210,7 @@ def test_dagger_aggregates_labelled_states(real_demos):
 
 
 @pytest.mark.slow
-def test_the_dagger_labeller_stacks_and_recentres_where_the_demonstrator_rises():
+def test_the_dagger_labeller_stacks_and_its_motion_label_is_continuous():
     from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy, run_episode
     from osil.stacking.task import load
 
@@ -219,15 +220,25 @@ def test_the_dagger_labeller_stacks_and_recentres_where_the_demonstrator_rises()
                                      rng=np.random.default_rng(seed))
         assert run_episode(env, pol, np.random.default_rng(seed))["success"]
     env = load("ab c", seed=0)
-    obs = {k: np.asarray(v) for k, v in env.reset().observation.items()}
+    obs0 = {k: np.asarray(v) for k, v in env.reset().observation.items()}
     demo, lab = ScriptedPolicy.for_env(env), ScriptedPolicy.for_env(env, params=LABELLER_PARAMS)
-    # put the gripper 1.5 cm beside a's grasp point, low, fingers open
-    src = obs["block_pos"][0]
-    obs["gripper_pos"] = src + np.array([0.0, 0.015, 0.008])
-    obs["block_rel"] = obs["block_pos"] - obs["gripper_pos"]
-    assert demo.phase(obs) == "rise" and lab.phase(obs) == "recenter"
-    a = lab.act(obs)
-    assert a[2] == 0.0 and a[1] < 0 and a[3] > 0  # slide back towards the block, fingers open
+    src = obs0["block_pos"][0]
+
+    def at(dy, dz=0.008):  # gripper dy beside a's grasp point, fingers open
+        obs = dict(obs0)
+        obs["gripper_pos"] = src + np.array([0.0, dy, dz])
+        obs["block_rel"] = obs["block_pos"] - obs["gripper_pos"]
+        return obs
+
+    # 1.5 cm beside, low: the demonstrator rises to the travel height; the labeller slides back
+    # while staying low (its cone allows 6 mm above the grasp point there)
+    assert demo.phase(at(0.015)) == "rise" and demo.act(at(0.015))[2] > 0.5
+    a = lab.act(at(0.015))
+    assert lab.phase(at(0.015)) == "descend_grasp" and a[1] < -0.1 and abs(a[2]) < 0.2 and a[3] > 0
+    # across the closing boundary (1 cm) only the grip label flips; the motion keeps converging
+    inside, outside = lab.act(at(0.0095)), lab.act(at(0.0105))
+    assert lab.phase(at(0.0095)) == "close" and inside[3] < 0 < outside[3]
+    assert np.abs(inside[:3] - outside[:3]).max() < 0.05 and inside[1] < -0.1
 
 
 def test_rollouts_keep_each_distinct_state_once():
@@ -347,3 +358,73 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
     for m in cfg.methods:
         np.testing.assert_allclose(results[1].trained[m].history["loss"],
                                    results[2].trained[m].history["loss"], rtol=1e-6)
+
+
+def test_tables_beside_the_paper_carry_intervals_and_counts():
+    from osil.stats import Rate
+
+    rng = np.random.default_rng(0)
+    rows = [{"split": split, "stages": s, "method": m, "success": bool(rng.random() < 0.6)}
+            for split in ("train", "test") for s in (1, 2) for m in ("bc", "final_state")
+            for _ in range(7 + 3 * s)]
+    evals = pd.DataFrame(rows)
+    t = X.beside_paper(evals, "train")
+    assert list(t.index) == [1, 2]
+    for m in ("bc", "final_state"):
+        for s in (1, 2):
+            g = evals[(evals.split == "train") & (evals.stages == s) & (evals.method == m)]
+            r = Rate(int(g.success.sum()), len(g))
+            lo, hi = r.interval
+            assert t.loc[s, f"{m} n"] == len(g)
+            np.testing.assert_allclose(
+                t.loc[s, [f"{m} ours", f"{m} lo", f"{m} hi"]].to_numpy(float),
+                [100 * r.rate, 100 * lo, 100 * hi])
+    assert "bc paper" in t.columns  # the paper's column beside ours
+
+
+@pytest.mark.parametrize("conditioning", ["final_state", "snapshot", "full"])
+def test_only_the_full_demonstration_reads_the_temporal_dropout_rate(conditioning):
+    # Final state and Snapshot train to the same weights whatever dropout_p says (so their
+    # checkpoints stay valid when only the full-demonstration dropout rate changes); full does not.
+    demos = fake_tasks()
+    states = []
+    for p in (0.95, 0.5):
+        tr = _trainer(net_for(demos, conditioning=conditioning, dropout_p=p), demos)
+        tr.fit(5, progress=False)
+        states.append(tr.model.state_dict())
+    same = all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    assert same == (conditioning != "full")
+
+
+def test_a_changed_labeller_or_beta_renames_the_dagger_rounds_but_keeps_the_bc_pretraining(
+        monkeypatch, tmp_path):
+    import dataclasses
+
+    from osil.config import load_config
+    from osil.stacking import demonstrator
+
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path))
+    cfg = load_config("stacking", "ci")
+    before = [X.checkpoint_path(cfg, "dagger", r) for r in (0, 1)]
+    assert "_lab" not in before[0].name and f"_lab{X.labeller_tag(cfg)}" in before[1].name
+    other_beta = [X.checkpoint_path(dataclasses.replace(cfg, dagger_beta=0.0), "dagger", r)
+                  for r in (0, 1)]
+    assert other_beta[0] == before[0] and other_beta[1] != before[1]
+    monkeypatch.setattr(demonstrator, "LABELLER_PARAMS",
+                        dataclasses.replace(demonstrator.LABELLER_PARAMS, align_tol=0.02))
+    after = [X.checkpoint_path(cfg, "dagger", r) for r in (0, 1)]
+    assert after[0] == before[0] and after[1] != before[1]
+
+
+def test_dagger_mixture_executes_the_labeller_with_probability_beta(real_demos):
+    net = net_for(real_demos)
+    new, rows = DG.collect_rollouts(net, real_demos, 1, seed=3, copies=2, batch_envs=1,
+                                    expert_beta=1.0)
+    (roll,) = new["ab_c"]  # beta = 1: the labeller drives, and it stacks
+    np.testing.assert_allclose(roll.actions, roll.extras["actions_clean"], atol=1e-6)
+    assert rows[0]["success"]
+    new, _ = DG.collect_rollouts(net, real_demos, 1, seed=3, copies=2, batch_envs=1,
+                                 expert_beta=0.5)
+    (mixed,) = new["ab_c"]
+    same = np.isclose(mixed.actions, mixed.extras["actions_clean"], atol=1e-6).all(1)
+    assert 0.2 < same.mean() < 0.9  # about half the steps are the labeller's

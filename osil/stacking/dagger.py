@@ -1,6 +1,8 @@
 """DAgger for block stacking (section 3.3, appendix B.5).
 
-One round: roll the current policy out on the training tasks, each episode conditioned on a
+One round: roll the current policy out on the training tasks (round r executes the scripted
+labeller's action instead of the policy's at each step with probability ``dagger_beta ** r``:
+DAgger's mixture policy, Ross et al. 2011), each episode conditioned on a
 training demonstration of its task; label every visited state with the scripted demonstrator's
 noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: it recentres in place where
 the collection demonstrator would rise and come back; computed from the observation alone);
@@ -88,14 +90,20 @@ def collect_rollouts(
     workers: int = 1,
     batch_envs: int = 16,
     start_stages: str | int = 0,
+    labeller=None,
+    expert_beta: float = 0.0,
 ) -> tuple[dict[str, list[StoredDemo]], list[dict]]:
     """Roll ``net`` out (greedy, ``copies`` ensemble) on the tasks of ``demos``, conditioned on
     those demonstrations; return the labelled rollouts per task and the episode rows (without
-    trajectories). ``start_stages="all"``: also from every stage start, one stage each."""
+    trajectories). ``start_stages="all"``: also from every stage start, one stage each.
+    ``labeller``: ``DemoParams`` of the labelling demonstrator (default ``LABELLER_PARAMS``).
+    ``expert_beta``: probability that a rollout step executes the labeller's action instead of
+    the policy's (the mixture policy of DAgger; 0: the policy alone)."""
     eps = make_episodes(demos, episodes_per_task, seed, start_stages=start_stages,
                         one_stage=start_stages == "all")
     spec = NetSpec.from_net(net, copies, seed)
-    rows, _ = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=True)
+    rows, _ = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=True,
+                           labeller=labeller, expert_beta=expert_beta)
     new = rows_to_demos(rows, bins)
     return new, [{k: v for k, v in r.items() if k != "trajectory"} for r in rows]
 

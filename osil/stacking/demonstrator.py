@@ -72,6 +72,15 @@ class DemoParams:
     recenter_tol: float = 0.0  # > 0: open fingers this close (xy) to the grasp point, below
     # the travel height, slide over it in place instead of rising (the DAgger labeller's
     # LABELLER_PARAMS; 0 for collection, so that datasets stay as collected)
+    funnel_slope: float = 0.0  # > 0: approach inside a cone around the grasp point instead of
+    # the rise / approach / descend thresholds: the height allowed above the grasp point is
+    # funnel_slope x (xy error - align_tol), capped at the travel height, and sideways motion
+    # fades in as the gripper reaches that height, so the label is a continuous function of the
+    # state (the DAgger labeller's LABELLER_PARAMS; 0 for collection)
+    funnel_fade: float = 0.02  # below the allowed height by this much: no sideways motion
+    track_goal: bool = False  # True: while closing on the source block or releasing it on the
+    # target, keep moving towards the grasp / place point instead of standing still, so the
+    # motion label does not jump to zero where the grip label flips (LABELLER_PARAMS)
     grasp_tol_xy: float = 0.005  # xy error to start closing
     grasp_tol_z: float = 0.006  # z error to start closing
     grasp_z_offset: float = 0.008  # grip site above the block centre at grasp (tips clear)
@@ -88,14 +97,23 @@ class DemoParams:
     contact_noise_scale: float = 0.3  # collection noise factor in CONTACT_PHASES
 
 
-# The DAgger labeller (osil.stacking.evaluation, record=True): the demonstrator, except that a
-# gripper 1-2 cm off the grasp point below the travel height recentres in place. Without it the
-# label jumps from "descend and close" to "rise to the travel height" at 1 cm, which a policy of
-# about 1 cm precision cannot resolve. Measured (Snapshot stage-wise success after one DAgger
-# round, n = 60, from 78% before it): 8% without this, 13% with it -- NOT a fix; the README's
-# stacking results say what is left. Relabelling the small datasets with it changes 971 of
-# 162 215 expert steps (0.6%).
-LABELLER_PARAMS = DemoParams(recenter_tol=0.02)
+# The DAgger labeller (osil.stacking.evaluation, record=True): the demonstrator with labels that
+# are continuous where a policy of about 1 cm precision lives. The collection demonstrator's
+# thresholds are far tighter than the physics needs (measured, 8 seeds each: grasps succeed with
+# the aim 2 cm off in x and 1.5 cm in y; "resting on" allows half an edge, 2.5 cm), and its
+# labels jump there: descend / rise to the travel height at 1 cm, move / stand still where the
+# grip flips. Rolled-out policies sit right at those jumps and, retrained on them, stall (seen: a
+# policy 1 cm above the grasp point, motion ~0, grip output ~0.6, until the time limit). So the
+# labeller approaches inside a cone (funnel_slope) that is flat within align_tol = 1.2 cm,
+# closes within 1 cm, places within 8 mm, and keeps moving to the grasp / place point while the
+# grip flips (track_goal). Measured (Snapshot, one DAgger round of 5k iterations from the same
+# BC checkpoint at 78% / 27.5% stage-wise success, n = 60 / 40; after 2.5k / 5k iterations,
+# stage 1): rise-at-1-cm 8% (5k), recentre-in-place 13% (5k), cone only 5% / 22%, cone +
+# tolerances 43% / 28%, all of this 48% / 35%; 5k more BC iterations without rollouts: 38% /
+# 80%. Stage 2 fell to 0% with every labeller. NOT a fix: the README's stacking results say
+# what is left. A stalled policy at these states was the one measured failure mode.
+LABELLER_PARAMS = DemoParams(funnel_slope=2.0, align_tol=0.012, grasp_tol_xy=0.01,
+                             place_tol=0.008, track_goal=True)
 
 
 class ScriptedPolicy:
@@ -235,6 +253,8 @@ class ScriptedPolicy:
             tol = prm.place_tol + prm.place_tol_per_level * level
             if dxy <= tol and gap <= prm.release_gap:
                 action[3] = 1.0
+                if prm.track_goal:  # keep creeping onto the target while opening
+                    action[:3] = self._move(np.array([exy[0], exy[1], -prm.slow_speed / prm.gain]))
                 return action, "release"
             if dxy > prm.align_tol:
                 if p[src, 2] < travel - 0.01:
@@ -267,6 +287,8 @@ class ScriptedPolicy:
         if cmd < 0.0:
             if between[src] and opening > size - 0.012:
                 action[3] = -1.0  # closing on the source block: wait
+                if prm.track_goal:
+                    action[:3] = self._move(e)
                 return action, "closing"
             if np.any(between):
                 action[3] = 1.0  # fingers closed around something else: open in place
@@ -276,6 +298,8 @@ class ScriptedPolicy:
             return action, "open"
         action[3] = 1.0
         travel = tops.max() + FINGERTIP_BELOW_SITE + prm.clearance
+        if prm.funnel_slope > 0:
+            return self._funnel(e, dxy, g, grasp, travel, opening, tops[src])
         if dxy > prm.align_tol:
             low = g[2] < travel - 0.01
             if low and dxy <= prm.recenter_tol and opening >= size + 0.5 * prm.open_margin:
@@ -290,11 +314,35 @@ class ScriptedPolicy:
             return action, "approach"
         if dxy <= prm.grasp_tol_xy and abs(e[2]) <= prm.grasp_tol_z:
             action[3] = -1.0
+            if prm.track_goal:
+                action[:3] = self._move(e)
             return action, "close"
         z_goal = grasp[2]
         if opening < size + prm.open_margin:  # wait above the block until open
             z_goal = max(z_goal, tops[src] + FINGERTIP_BELOW_SITE + 0.01)
         action[:3] = self._move(np.array([e[0], e[1], z_goal - g[2]]))
+        return action, "descend_grasp"
+
+
+    def _funnel(self, e, dxy, g, grasp, travel, opening, src_top) -> tuple[np.ndarray, str]:
+        """Approach and grasp inside a cone around the grasp point (``funnel_slope > 0``)."""
+        prm, size = self.params, self.geometry.block_size
+        action = np.zeros(4)
+        action[3] = 1.0
+        if dxy <= prm.grasp_tol_xy and abs(e[2]) <= prm.grasp_tol_z:
+            action[3] = -1.0
+            if prm.track_goal:
+                action[:3] = self._move(e)
+            return action, "close"
+        allowed = grasp[2] + prm.funnel_slope * max(0.0, dxy - prm.align_tol)
+        z_goal = min(max(travel, grasp[2]), allowed)
+        if opening < size + prm.open_margin:  # wait above the block until open
+            z_goal = max(z_goal, src_top + FINGERTIP_BELOW_SITE + 0.01)
+        low = z_goal - g[2]  # > 0: below the allowed height
+        side = float(np.clip(1.0 - low / prm.funnel_fade, 0.0, 1.0))
+        action[:3] = self._move(np.array([side * e[0], side * e[1], z_goal - g[2]]))
+        if allowed >= travel:
+            return action, ("approach" if side > 0 else "rise")
         return action, "descend_grasp"
 
 

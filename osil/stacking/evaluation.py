@@ -135,13 +135,18 @@ def run_lockstep(
     episodes: Sequence[dict],
     batch_envs: int = 16,
     record: bool = False,
+    labeller=None,
+    expert_beta: float = 0.0,
 ) -> tuple[list[dict], dict]:
     """Run ``episodes`` (dicts: ``layout``, ``seed``, ``start_stage``, ``one_stage``, plus any
     metadata copied to the row) with up to ``batch_envs`` environments stepped together.
 
     ``record=True`` also returns each episode's visited observations, executed actions and the
     scripted demonstrator's noise-free label of every visited state (for DAgger), under
-    ``row["trajectory"]``.
+    ``row["trajectory"]``; ``labeller`` (a ``DemoParams``) tunes that demonstrator
+    (default ``LABELLER_PARAMS``). ``expert_beta > 0`` (DAgger's mixture policy, Ross et al.
+    2011): at each step of a recorded episode the labeller's action is executed instead of the
+    policy's with this probability (drawn from a generator seeded by the episode's seed).
 
     Returns (rows in episode order, timing stats: ``policy_s``, ``env_s``, ``steps``, ``calls``).
     """
@@ -184,7 +189,10 @@ def run_lockstep(
         if record:
             st["obs"] = [ts.observation]
             st["actions"] = []
-            st["labeller"] = ScriptedPolicy.for_env(env, params=LABELLER_PARAMS)
+            st["labeller"] = ScriptedPolicy.for_env(
+                env, params=LABELLER_PARAMS if labeller is None else labeller)
+            if expert_beta > 0:
+                st["mix_rng"] = np.random.default_rng([int(ep["seed"]) % (2**32), 7])
         slots[slot] = st
         actor.begin(slot, e, env, ep)
 
@@ -232,6 +240,8 @@ def run_lockstep(
         for s, a in zip(active, actions):
             st = slots[s]
             a = np.asarray(a, np.float32)
+            if record and expert_beta > 0 and st["mix_rng"].random() < expert_beta:
+                a = st["labeller"].act(st["ts"].observation)
             st["ts"] = st["env"].step(a)
             st["steps"] += 1
             stats["steps"] += 1
@@ -258,11 +268,13 @@ def _run_job(job: dict) -> tuple[list[dict], dict]:
     """Worker: one chunk of episodes with one actor."""
     torch.set_num_threads(job.get("threads", 1))
     actor = job["spec"].actor(job["episodes"])
-    return run_lockstep(actor, job["episodes"], job["batch_envs"], job.get("record", False))
+    return run_lockstep(actor, job["episodes"], job["batch_envs"], job.get("record", False),
+                        job.get("labeller"), job.get("expert_beta", 0.0))
 
 
 def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: int = 16,
                  record: bool = False, progress: bool = False, threads: int = 1,
+                 labeller=None, expert_beta: float = 0.0,
                  ) -> tuple[pd.DataFrame | list[dict], dict]:
     """Run ``episodes`` with the policy ``spec`` over ``workers`` processes (round-robin chunks;
     results in episode order). Returns (rows, summed timing stats incl. ``wall_s``)."""
@@ -273,7 +285,9 @@ def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: in
     # sorted by task, so contiguous chunks left one worker with all the long episodes).
     order = [list(range(i, n, chunks)) for i in range(chunks)]
     jobs = [{"spec": spec, "episodes": [episodes[i] for i in idx], "batch_envs": batch_envs,
-             "record": record, "threads": threads} for idx in order if idx]
+             "record": record, "threads": threads, "labeller": labeller,
+             "expert_beta": expert_beta}
+            for idx in order if idx]
     if workers <= 1:
         torch_threads = torch.get_num_threads()
         results = [_run_job(j) for j in jobs]

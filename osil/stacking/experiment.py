@@ -11,9 +11,10 @@ and ``dagger`` share it), then runs ``dagger_rounds`` rounds. ``train_workers > 
 methods in that many processes side by side (one BC pre-training stays in one process).
 
 Caching: checkpoints live in ``cache_dir()/stacking/policies/<hash>/`` where the hash covers the
-training-relevant config fields and the data config; ``<conditioning>_<head>_round<r>.pt`` is a
-:class:`osil.train.Trainer` checkpoint (resumes exactly), ``<...>_round<r>_rollouts.pkl``
-the labelled DAgger rollouts of round r. Evaluation results are cached beside them. A checkpoint
+training-relevant config fields and the data config; ``<conditioning>_<head>_round0.pt`` (BC) and
+``<conditioning>_<head>_round<r>_lab<hash>.pt`` (DAgger round r >= 1; the hash is that of the
+labeller and ``dagger_beta``, :func:`labeller_tag`) are :class:`osil.train.Trainer` checkpoints (resume exactly),
+``<...>_round<r>_lab<hash>_rollouts.pkl`` the labelled DAgger rollouts of round r. Evaluation results are cached beside them. A checkpoint
 of another architecture or variant is refused with :class:`osil.train.CheckpointError`.
 """
 
@@ -120,8 +121,25 @@ def _stem(cfg: StackingConfig, method: str) -> str:
     return f"{nc.conditioning}_{nc.action_head}"
 
 
+def labeller_tag(cfg: StackingConfig | None = None) -> str:
+    """Short hash of how DAgger labels and rolls out (``LABELLER_PARAMS`` and, given ``cfg``,
+    ``dagger_beta``): names the files of DAgger rounds, so that changing either reruns the rounds
+    but keeps the BC pre-training."""
+    from osil.stacking.demonstrator import LABELLER_PARAMS
+
+    key: dict = dataclasses.asdict(LABELLER_PARAMS)
+    if cfg is not None and cfg.dagger_beta:
+        key["dagger_beta"] = cfg.dagger_beta
+    return config_hash(key)[:8]
+
+
+def _round_stem(cfg: StackingConfig, method: str, round_: int) -> str:
+    base = f"{_stem(cfg, method)}_round{round_}"
+    return base if round_ == 0 else f"{base}_lab{labeller_tag(cfg)}"
+
+
 def checkpoint_path(cfg: StackingConfig, method: str, round_: int) -> Path:
-    return run_dir(cfg) / f"{_stem(cfg, method)}_round{round_}.pt"
+    return run_dir(cfg) / f"{_round_stem(cfg, method, round_)}.pt"
 
 
 def rounds_of(cfg: StackingConfig, method: str) -> int:
@@ -161,14 +179,14 @@ def train_method(
     net = None
     for r in range(rounds_of(cfg, method) + 1):
         if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
-            rpath = run_dir(cfg) / f"{_stem(cfg, method)}_round{r}_rollouts.pkl"
+            rpath = run_dir(cfg) / f"{_round_stem(cfg, method, r)}_rollouts.pkl"
             if rpath.exists():
                 new, rows = _load_pickle(rpath)
             else:
                 new, rows = DG.collect_rollouts(
                     net, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
                     bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
-                    batch_envs=cfg.batch_envs)
+                    batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r)
                 atomic_write_bytes(rpath, pickle.dumps((new, rows)))
             extra = DG.aggregate(extra, new)
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
@@ -361,7 +379,8 @@ def rates_long(evals: pd.DataFrame) -> pd.DataFrame:
 
 
 def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
-    """Our success (%) with episode count beside the paper's (Table 3: train, Table 4: test)."""
+    """Our success (%) with its 95% Wilson interval (``lo``/``hi``, %) and episode count beside
+    the paper's (Table 3: train, Table 4: test)."""
     paper = reference.TABLE_3 if split == "train" else reference.TABLE_4
     t = EV.success_table(evals[evals["split"] == split], by=("stages", "method"))
     cols = {}
@@ -371,6 +390,8 @@ def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
         if m in ours_methods:
             sub = t.xs(m, level="method")
             cols[f"{m} ours"] = 100 * sub["success"]
+            cols[f"{m} lo"] = 100 * sub["ci_low"]
+            cols[f"{m} hi"] = 100 * sub["ci_high"]
             cols[f"{m} n"] = sub["episodes"]
         if m in paper.columns:
             cols[f"{m} paper"] = paper[m]
