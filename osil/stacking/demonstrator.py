@@ -108,10 +108,11 @@ class DemoParams:
 # closes within 1 cm, places within 8 mm, and keeps moving to the grasp / place point while the
 # grip flips (track_goal). Measured (Snapshot, one DAgger round of 5k iterations from the same
 # BC checkpoint at 78% / 27.5% stage-wise success, n = 60 / 40; after 2.5k / 5k iterations,
-# stage 1): rise-at-1-cm 8% (5k), recentre-in-place 13% (5k), cone only 5% / 22%, cone +
-# tolerances 43% / 28%, all of this 48% / 35%; 5k more BC iterations without rollouts: 38% /
-# 80%. Stage 2 fell to 0% with every labeller. NOT a fix: the README's stacking results say
-# what is left. A stalled policy at these states was the one measured failure mode.
+# stage 1), with the policy alone in the rollouts: rise-at-1-cm 8% (5k), recentre-in-place 13%
+# (5k), cone only 5% / 22%, cone + tolerances 43% / 28%, all of this 48% / 35%; 5k more BC
+# iterations without rollouts: 38% / 80%. What made DAgger help was the mixture policy
+# (StackingConfig.dagger_beta = 0.5, with this labeller): 100% / 100%, stage 2 27.5%. The
+# mixture with the collection demonstrator as labeller was not measured.
 LABELLER_PARAMS = DemoParams(funnel_slope=2.0, align_tol=0.012, grasp_tol_xy=0.01,
                              place_tol=0.008, track_goal=True)
 
