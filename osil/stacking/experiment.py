@@ -13,9 +13,10 @@ methods in that many processes side by side (one BC pre-training stays in one pr
 Caching: checkpoints live in ``cache_dir()/stacking/policies/<hash>/`` where the hash covers the
 training-relevant config fields and the data config; ``<conditioning>_<head>_round0.pt`` (BC) and
 ``<conditioning>_<head>_round<r>_lab<hash>.pt`` (DAgger round r >= 1; the hash is that of the
-labeller and ``dagger_beta``, :func:`labeller_tag`) are :class:`osil.train.Trainer` checkpoints (resume exactly),
-``<...>_round<r>_lab<hash>_rollouts.pkl`` the labelled DAgger rollouts of round r. Evaluation results are cached beside them. A checkpoint
-of another architecture or variant is refused with :class:`osil.train.CheckpointError`.
+labeller and ``dagger_beta``, :func:`labeller_tag`) are :class:`osil.train.Trainer` checkpoints
+(resume exactly), ``<...>_round<r>_lab<hash>_rollouts.pkl`` the labelled DAgger rollouts of
+round r. Evaluation results are cached beside them. A checkpoint of another architecture or
+variant is refused with :class:`osil.train.CheckpointError`.
 """
 
 from __future__ import annotations
