@@ -4,8 +4,8 @@ One round: roll the current policy out on the training tasks (round r executes t
 labeller's action instead of the policy's at each step with probability ``dagger_beta ** r``:
 DAgger's mixture policy, Ross et al. 2011), each episode conditioned on a
 training demonstration of its task; label every visited state with the scripted demonstrator's
-noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: it recentres in place where
-the collection demonstrator would rise and come back; computed from the observation alone);
+noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: continuous labels where the
+collection demonstrator's jump, see its comment; computed from the observation alone);
 store each rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the policy
 did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the
 earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps

@@ -70,8 +70,8 @@ class DemoParams:
     clearance: float = 0.03  # vertical margin above block tops while travelling
     align_tol: float = 0.01  # xy error below which the gripper may descend
     recenter_tol: float = 0.0  # > 0: open fingers this close (xy) to the grasp point, below
-    # the travel height, slide over it in place instead of rising (the DAgger labeller's
-    # LABELLER_PARAMS; 0 for collection, so that datasets stay as collected)
+    # the travel height, slide over it in place instead of rising (an earlier DAgger labeller,
+    # measured and superseded by funnel_slope; 0 for collection)
     funnel_slope: float = 0.0  # > 0: approach inside a cone around the grasp point instead of
     # the rise / approach / descend thresholds: the height allowed above the grasp point is
     # funnel_slope x (xy error - align_tol), capped at the travel height, and sideways motion

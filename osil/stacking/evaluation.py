@@ -124,6 +124,11 @@ class _ScriptedActor(_Actor):
 
 # ------------------------------------------------------------------------------ lockstep runner
 
+# Second seed word of an episode's expert-mixing generator (DAgger's mixture policy): a stream of
+# its own, independent of the environment's placements drawn from the same episode seed.
+_MIX_STREAM = 7
+
+
 def _new_env(layout: str, seed: int, start_stage: int):
     from osil.stacking.task import load
 
@@ -192,7 +197,7 @@ def run_lockstep(
             st["labeller"] = ScriptedPolicy.for_env(
                 env, params=LABELLER_PARAMS if labeller is None else labeller)
             if expert_beta > 0:
-                st["mix_rng"] = np.random.default_rng([int(ep["seed"]) % (2**32), 7])
+                st["mix_rng"] = np.random.default_rng([int(ep["seed"]) % (2**32), _MIX_STREAM])
         slots[slot] = st
         actor.begin(slot, e, env, ep)
 
