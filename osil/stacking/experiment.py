@@ -122,14 +122,14 @@ def _stem(cfg: StackingConfig, method: str) -> str:
     return f"{nc.conditioning}_{nc.action_head}"
 
 
-def labeller_tag(cfg: StackingConfig | None = None) -> str:
-    """Short hash of how DAgger labels and rolls out (``LABELLER_PARAMS`` and, given ``cfg``,
-    ``dagger_beta``): names the files of DAgger rounds, so that changing either reruns the rounds
-    but keeps the BC pre-training."""
+def labeller_tag(cfg: StackingConfig) -> str:
+    """Short hash of how DAgger labels and rolls out (``LABELLER_PARAMS`` and ``dagger_beta``):
+    names the files of DAgger rounds, so that changing either reruns the rounds but keeps the BC
+    pre-training."""
     from osil.stacking.demonstrator import LABELLER_PARAMS
 
     key: dict = dataclasses.asdict(LABELLER_PARAMS)
-    if cfg is not None and cfg.dagger_beta:
+    if cfg.dagger_beta:
         key["dagger_beta"] = cfg.dagger_beta
     return config_hash(key)[:8]
 
