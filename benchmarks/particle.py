@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from osil.config import load_config
+from osil.nn import set_torch_threads
 from osil.particle import env as P
 from osil.particle import experiment as E
 from osil.particle import models as M
@@ -53,7 +54,7 @@ def bench_env(num_envs: int, n: int, steps: int) -> None:
 
 
 def bench_training(max_iterations: int, eval_every: int, threads: int) -> None:
-    torch.set_num_threads(threads)
+    set_torch_threads(threads)
     cfg = load_config("particle", "small", landmarks=[10])
     tic = time.perf_counter()
     data = E.load_datasets(cfg, 10)

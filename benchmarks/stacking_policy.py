@@ -21,12 +21,14 @@ import time
 
 import torch
 
+from osil.nn import set_torch_threads
+
 
 def training_rate(threads: int, iters: int) -> float:
     from osil.nn.weightnorm import data_dependent_init
     from osil.stacking.network import Demo, Observation, StackingNetConfig, StackingPolicyNet
 
-    torch.set_num_threads(threads)
+    set_torch_threads(threads)
     torch.manual_seed(0)
     B, K, T, N = 8, 8, 1000, 10  # dropout 0.95 keeps 50 of 1000 steps
     demo = Demo(torch.randn(B, T, N, 3) * 0.2, torch.randn(B, T, 2))
@@ -36,7 +38,7 @@ def training_rate(threads: int, iters: int) -> float:
     net = StackingPolicyNet(StackingNetConfig(D=64, action_head="continuous"))
     g = torch.Generator().manual_seed(0)
     data_dependent_init(net, demo, obs, di, generator=g)
-    opt = torch.optim.Adamax(net.parameters(), lr=1e-3)
+    opt = torch.optim.Adamax(net.parameters(), lr=1e-3, foreach=True)  # as osil.train.Trainer
 
     def step():
         loss = net.loss(net(demo, obs, di, generator=g), target)

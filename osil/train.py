@@ -110,7 +110,9 @@ class Trainer:
         self.iterations_per_epoch = iterations_per_epoch
         self.checkpoint_every = checkpoint_every
         self.callbacks = list(callbacks)
-        self.optimizer = torch.optim.Adamax(self.model.parameters(), lr=lr)
+        # foreach: one fused update over all parameters (same arithmetic; ~2x faster step on
+        # CPU, where torch's default is the per-parameter loop)
+        self.optimizer = torch.optim.Adamax(self.model.parameters(), lr=lr, foreach=True)
         self.iteration = 0
         self.rows: list[dict[str, Any]] = []
         self.train_seconds = 0.0

@@ -293,7 +293,7 @@ def _collect_preactivations(net, *args, **kwargs):
 
     def hook(mod, inputs, kw, output):
         mask = kw.get("mask")
-        if isinstance(mod, WNConv1d):
+        if isinstance(mod, WNConv1d) and kw.get("time_axis") is None:
             y = output.transpose(1, 2)  # (B, L, C)
         else:
             y = output
@@ -352,6 +352,46 @@ def test_weightnorm_layers_exclude_masked_positions():
     # masked steps read as zeros, like the zero padding past the sequence end
     short = conv(x[1:2, :, :5])
     torch.testing.assert_close(conv(x[1:2], mask=tmask[1:2])[..., :5], short)
+
+
+@pytest.mark.parametrize("padding", ["causal", "same"])
+@pytest.mark.parametrize("kernel,dilation", [(2, 1), (2, 4), (3, 2), (2, 16)])
+def test_channels_last_conv_equals_the_conv1d_path(padding, kernel, dilation):
+    """The (B, T, N, C) path of WNConv1d (time_axis) is the same convolution as F.conv1d on
+    (B*N, C, T), masked steps and data-dependent init included."""
+    g = torch.Generator().manual_seed(3)
+    B, T, N, C = 3, 11, 4, 5
+    x = torch.randn(B, T, N, C, generator=g)
+    mask = torch.rand(B, T, N, generator=g) > 0.3
+    a = WNConv1d(C, 6, kernel_size=kernel, dilation=dilation, padding=padding)
+    b = WNConv1d(C, 6, kernel_size=kernel, dilation=dilation, padding=padding)
+    b.load_state_dict(a.state_dict())
+    to_bcl = lambda t: t.permute(0, 2, 3, 1).reshape(B * N, -1, T)  # noqa: E731
+    m_bl = mask.permute(0, 2, 1).reshape(B * N, T)
+    data_dependent_init(a, to_bcl(x), mask=m_bl)
+    data_dependent_init(b, x, mask=mask, time_axis=1)
+    torch.testing.assert_close(b.g, a.g, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(b.bias, a.bias, atol=1e-5, rtol=1e-5)
+    ref = a(to_bcl(x), mask=m_bl).reshape(B, N, 6, T).permute(0, 3, 1, 2)  # (B, T, N, 6)
+    torch.testing.assert_close(b(x, mask=mask, time_axis=1), ref, atol=1e-5, rtol=1e-5)
+
+
+def test_eval_weight_cache_follows_parameter_updates():
+    """Without autograd a weight-normalised layer reuses its weight; an optimizer step or
+    load_state_dict must still show up in the next no-grad forward."""
+    lin = WNLinear(3, 4)
+    x = torch.randn(5, 3, generator=torch.Generator().manual_seed(0))
+    fresh = lambda: torch.nn.functional.linear(  # noqa: E731
+        x, lin.g[:, None] * lin.v / lin.v.norm(dim=1, keepdim=True), lin.bias)
+    with torch.no_grad():
+        torch.testing.assert_close(lin(x), fresh())
+    opt = torch.optim.Adamax(lin.parameters(), lr=0.1)
+    lin(x).sum().backward()
+    opt.step()
+    with torch.no_grad():
+        torch.testing.assert_close(lin(x), fresh())
+        lin.load_state_dict({k: v * 2 for k, v in lin.state_dict().items()})
+        torch.testing.assert_close(lin(x), fresh())
 
 
 # ------------------------------------------------------------------------------ training

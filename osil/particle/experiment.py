@@ -29,6 +29,7 @@ from osil.config import ParticleConfig, config_dict, config_hash, seed_for
 from osil.data.hdf5 import Demo, DemoFile, write_demos
 from osil.data.sampler import PairedSampler
 from osil.io import cache_dir
+from osil.nn import set_torch_threads
 from osil.particle import models as M
 from osil.particle.demonstrator import demonstrator_actions
 from osil.particle.env import BatchedParticleReaching, check_num_landmarks
@@ -194,7 +195,7 @@ def train_policy(
     ``train_seconds`` (wall time spent in optimisation steps, not evaluation).
     """
     M.check_architecture(architecture)
-    torch.set_num_threads(cfg.threads)
+    set_torch_threads(cfg.threads)
     datasets = datasets or load_datasets(cfg, num_landmarks)
     torch.manual_seed(seed_for(cfg.seed, "init", architecture, num_landmarks))
     model = M.build(architecture, num_landmarks, cfg)

@@ -32,6 +32,7 @@ import pandas as pd
 import torch
 
 from osil.data.hdf5 import Demo as StoredDemo
+from osil.nn import set_torch_threads
 from osil.stacking.dataset import layout_of, run_jobs, seed_for
 from osil.stacking.outcomes import Outcome
 from osil.stats import Rate
@@ -271,7 +272,7 @@ def run_lockstep(
 
 def _run_job(job: dict) -> tuple[list[dict], dict]:
     """Worker: one chunk of episodes with one actor."""
-    torch.set_num_threads(job.get("threads", 1))
+    set_torch_threads(job.get("threads", 1))
     actor = job["spec"].actor(job["episodes"])
     return run_lockstep(actor, job["episodes"], job["batch_envs"], job.get("record", False),
                         job.get("labeller"), job.get("expert_beta", 0.0))

@@ -29,11 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 
 from osil import reference
 from osil.config import StackingConfig, config_dict, config_hash, load_config
 from osil.io import atomic_write_bytes, cache_dir
+from osil.nn import set_torch_threads
 from osil.stacking import dagger as DG
 from osil.stacking import evaluation as EV
 from osil.stacking.dataset import layouts_for, load_dataset, seed_for, task_name
@@ -169,7 +169,7 @@ def train_method(
     progress: bool = True,
 ) -> TrainResult:
     """Train (or resume, or load) ``method``: BC pre-training, then its DAgger rounds."""
-    torch.set_num_threads(cfg.torch_threads)
+    set_torch_threads(cfg.torch_threads)
     data = data or load_data(cfg, progress)
     nc = net_config(cfg, method)
     cond = _stem(cfg, method) if nc.action_head != "continuous" else nc.conditioning  # seeds

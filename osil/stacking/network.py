@@ -338,6 +338,12 @@ def _shared_query_attention(
         logits = logits.masked_fill(~mask.unsqueeze(-2), _NEG)
     weights = torch.softmax(logits, dim=-1)  # (..., H, N)
     attn.last_weights = weights.detach()
+    if memory.dim() >= 3 and memory.shape[-3] == 1 and weights.dim() >= 3:
+        # memory shared by the queries of axis -3 (every block reads the same blocks): one
+        # (Q*H, N) @ (N, M) product per batch row instead of broadcasting memory to every query
+        Q, H = weights.shape[-3], weights.shape[-2]
+        out = weights.flatten(-3, -2) @ memory.squeeze(-3)  # (..., Q*H, M)
+        return out.unflatten(-2, (Q, H)), weights  # (..., Q, H, M), (..., Q, H, N)
     return weights @ memory, weights  # (..., H, M), (..., H, N)
 
 
@@ -350,11 +356,7 @@ class TemporalConv(nn.Module):
         self.conv = WNConv1d(c_in, c_out, kernel, dilation=dilation, padding=padding)
 
     def forward(self, x: Tensor, mask: Tensor) -> Tensor:
-        B, T, N, C = x.shape
-        y = x.permute(0, 2, 3, 1).reshape(B * N, C, T)  # (B*N, C, T)
-        m = mask.permute(0, 2, 1).reshape(B * N, T)  # (B*N, T)
-        y = self.conv(y, mask=m)  # (B*N, C_out, T)
-        return y.reshape(B, N, -1, T).permute(0, 3, 1, 2)  # (B, T, N, C_out)
+        return self.conv(x, mask=mask, time_axis=1)  # (B, T, N, C_out)
 
 
 class NeighbourhoodAttention(nn.Module):
@@ -511,9 +513,14 @@ class ContextNetwork(nn.Module):
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """-> context embedding (B_obs, 2 + 6H), attention weights by name."""
         D, H = self.D, self.H
-        hd = emb.h[demo_index]  # (B, T, N, D) per observation
-        tmask = emb.time_mask[demo_index]  # (B, T)
-        bmask = emb.block_mask[demo_index]  # (B, N)
+        if demo_index.shape[0] == emb.h.shape[0] and torch.equal(
+            demo_index, torch.arange(emb.h.shape[0], device=demo_index.device)
+        ):  # one observation per embedding row, in order (acting): no per-observation copy
+            hd, tmask, bmask = emb.h, emb.time_mask, emb.block_mask
+        else:
+            hd = emb.h[demo_index]  # (B, T, N, D) per observation
+            tmask = emb.time_mask[demo_index]  # (B, T)
+            bmask = emb.block_mask[demo_index]  # (B, N)
         B, T, N, _ = hd.shape
         block = obs.blocks  # (B, N, 3)
         robot = obs.robot[:, None, :].expand(B, N, obs.robot.shape[-1])  # (B, N, 2)
