@@ -87,3 +87,18 @@ def test_summaries_count_episodes():
     assert b.loc[1, "manipulation failure"] == pytest.approx(100 / 3)
     assert b.loc[2, "wrong move"] == 50 and b.loc[2, "recoverable failure"] == 0
     np.testing.assert_allclose(b[D.OUTCOME_ORDER].sum(axis=1), 100)
+
+
+def test_a_demonstrator_version_bump_moves_datasets_and_policies(monkeypatch):
+    """Changing the collection demonstrator (its version) must not reuse old demonstrations or
+    the policies trained on them; version 1 keeps the original file names."""
+    from osil.stacking import demonstrator
+    from osil.stacking import experiment as X
+
+    dcfg, pcfg = load_config("stacking_data", "ci"), load_config("stacking", "ci")
+    before = D.dataset_path(dcfg, "train"), X.run_dir(pcfg)
+    assert "demonstrator_version" not in D.data_key(dcfg)
+    monkeypatch.setattr(demonstrator, "DEMONSTRATOR_VERSION", 2)
+    after = D.dataset_path(dcfg, "train"), X.run_dir(pcfg)
+    assert after[0] != before[0] and after[1] != before[1]
+    assert D.data_key(dcfg)["demonstrator_version"] == 2

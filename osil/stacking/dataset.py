@@ -142,9 +142,19 @@ def _collect_shard(shard: dict) -> dict[str, list[Demo]]:
     return {task_name(shard["layout"]): demos}
 
 
-def dataset_path(cfg: StackingDataConfig, split: str) -> Path:
+def data_key(cfg: StackingDataConfig) -> dict:
+    """What identifies the demonstrations of ``cfg``: its fields (not ``workers``) and the
+    collection demonstrator's version (omitted at version 1, the original one)."""
+    from osil.stacking.demonstrator import DEMONSTRATOR_VERSION
+
     key = {k: v for k, v in config_dict(cfg).items() if k not in ("workers",)}
-    return cache_dir() / FAMILY / config_hash(key) / f"{split}.h5"
+    if DEMONSTRATOR_VERSION != 1:
+        key["demonstrator_version"] = DEMONSTRATOR_VERSION
+    return key
+
+
+def dataset_path(cfg: StackingDataConfig, split: str) -> Path:
+    return cache_dir() / FAMILY / config_hash(data_key(cfg)) / f"{split}.h5"
 
 
 def _shards(cfg: StackingDataConfig, split: str) -> list[dict]:

@@ -36,7 +36,7 @@ from osil.io import atomic_write_bytes, cache_dir
 from osil.nn import set_torch_threads
 from osil.stacking import dagger as DG
 from osil.stacking import evaluation as EV
-from osil.stacking.dataset import layouts_for, load_dataset, seed_for, task_name
+from osil.stacking.dataset import data_key, layouts_for, load_dataset, seed_for, task_name
 from osil.stacking.network import StackingNetConfig, StackingPolicyNet
 from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
 from osil.train import Trainer, load_checkpoint
@@ -104,7 +104,7 @@ def net_config(cfg: StackingConfig, method: str) -> StackingNetConfig:
 def run_dir(cfg: StackingConfig) -> Path:
     dcfg = load_config("stacking_data", cfg.data_scale)
     key = {"train": {k: config_dict(cfg)[k] for k in _TRAIN_FIELDS},
-           "data": {k: v for k, v in config_dict(dcfg).items() if k != "workers"}}
+           "data": data_key(dcfg)}
     path = cache_dir() / FAMILY / "policies" / config_hash(key)
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -421,9 +421,11 @@ __all__ = [
 
 # ------------------------------------------------------------------------------ figures
 
-def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool = True):
+def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool = True,
+                           legend: bool = True):
     """Figure 3 (a)/(b): success by number of stages, one bar per method (Demo first), with
-    95% intervals; the paper's values as black ticks when ``paper``."""
+    95% intervals; the paper's values as black ticks when ``paper``; ``legend`` to the right of
+    the axes (pass False on all but one panel of a row)."""
     import matplotlib.pyplot as plt
 
     from osil.plotting import interval_errorbars
@@ -451,7 +453,8 @@ def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool
     ax.set_ylabel("success rate (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"{'training' if split == 'train' else 'test'} tasks")
-    ax.legend(fontsize=7, ncol=2)
+    if legend:  # outside the axes: bars reach 100% at every stage count, no corner is free
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     return ax
 
 
