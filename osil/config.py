@@ -305,6 +305,11 @@ class StackingConfig:
     """Rollouts per training task per DAgger round."""
     dagger_iterations: int = 1500
     """Training iterations per DAgger round."""
+    ema_decay: float = 0.0
+    """> 0: act with an exponential moving average of the weights (Polyak averaging, updated
+    after every step with this decay; it spans ~1/(1 - decay) iterations) instead of the last
+    iterate: evaluation, stage-wise curves and DAgger rollouts use the average, training is
+    unchanged. 0 = off (the last iterate, as the paper)."""
     dagger_beta: float = 0.5
     """DAgger's mixture policy (Ross et al. 2011): in round r's rollouts each step executes the
     scripted labeller's action instead of the policy's with probability ``dagger_beta ** r``

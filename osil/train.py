@@ -14,6 +14,7 @@
 
 from __future__ import annotations
 
+import copy
 import io
 import time
 from collections.abc import Callable, Sequence
@@ -82,6 +83,10 @@ class Trainer:
         checkpoint_every: epochs between checkpoints.
         callbacks: :class:`Callback` objects.
         lr: Adamax learning rate.
+        ema_decay: > 0 keeps an exponential moving average of the weights
+            (``ema = decay * ema + (1 - decay) * weights`` after every step; Polyak averaging):
+            :attr:`eval_model`, what callbacks evaluate and what a caller should act with, is
+            then the average. Training itself is unchanged. 0 = off.
         device: ``"cpu"`` or ``"cuda"``; ``None`` picks CUDA when present.
     """
 
@@ -98,8 +103,11 @@ class Trainer:
         checkpoint_every: int = 5,
         callbacks: Sequence[Callback] = (),
         lr: float = 1e-3,
+        ema_decay: float = 0.0,
         device: str | None = None,
     ):
+        if not 0.0 <= ema_decay < 1.0:
+            raise ValueError(f"ema_decay must be in [0, 1), got {ema_decay}")
         self.device = device or ("cuda" if torch.cuda.is_available() else "cpu")
         self.model = model.to(self.device)
         self.batch_fn = batch_fn
@@ -113,11 +121,25 @@ class Trainer:
         # foreach: one fused update over all parameters (same arithmetic; ~2x faster step on
         # CPU, where torch's default is the per-parameter loop)
         self.optimizer = torch.optim.Adamax(self.model.parameters(), lr=lr, foreach=True)
+        self.ema_decay = float(ema_decay)
+        self.ema_model: torch.nn.Module | None = None
+        if self.ema_decay > 0:
+            self.ema_model = copy.deepcopy(self.model).eval().requires_grad_(False)
         self.iteration = 0
         self.rows: list[dict[str, Any]] = []
         self.train_seconds = 0.0
         if self.checkpoint_path is not None and self.checkpoint_path.exists():
             self._restore(load_checkpoint(self.checkpoint_path, self.meta))
+
+    @property
+    def eval_model(self) -> torch.nn.Module:
+        """The model to act with: the weight average when ``ema_decay`` > 0, else the model."""
+        return self.ema_model if self.ema_model is not None else self.model
+
+    def reset_ema(self, state: dict | None = None) -> None:
+        """Restart the average from ``state`` (a state dict), or from the current weights."""
+        if self.ema_model is not None:
+            self.ema_model.load_state_dict(state if state is not None else self.model.state_dict())
 
     @property
     def history(self) -> pd.DataFrame:
@@ -137,6 +159,7 @@ class Trainer:
             "iteration": self.iteration,
             "rows": self.rows,
             "train_seconds": self.train_seconds,
+            "ema": None if self.ema_model is None else self.ema_model.state_dict(),
         }
 
     def _restore(self, payload: dict[str, Any]) -> None:
@@ -147,6 +170,7 @@ class Trainer:
         self.iteration = payload["iteration"]
         self.rows = list(payload["rows"])
         self.train_seconds = payload.get("train_seconds", 0.0)
+        self.reset_ema(payload.get("ema"))  # a checkpoint without an average starts one here
 
     def save(self) -> None:
         if self.checkpoint_path is not None:
@@ -160,6 +184,12 @@ class Trainer:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         self.optimizer.step()
+        if self.ema_model is not None:
+            with torch.no_grad():
+                ema, cur = list(self.ema_model.parameters()), list(self.model.parameters())
+                torch._foreach_lerp_(ema, cur, 1.0 - self.ema_decay)
+                for eb, b in zip(self.ema_model.buffers(), self.model.buffers()):
+                    eb.copy_(b)
         self.iteration += 1
         return float(loss.detach())
 

@@ -428,3 +428,32 @@ def test_dagger_mixture_executes_the_labeller_with_probability_beta(real_demos):
     (mixed,) = new["ab_c"]
     same = np.isclose(mixed.actions, mixed.extras["actions_clean"], atol=1e-6).all(1)
     assert 0.2 < same.mean() < 0.9  # about half the steps are the labeller's
+
+
+def test_with_a_weight_average_the_policy_that_acts_is_the_average(tmp_path, monkeypatch):
+    """ema_decay > 0: the returned policy, the DAgger rollouts and load_policy use the averaged
+    weights, the checkpoint keeps both; 0 keeps the directory of the runs before the field."""
+    import dataclasses
+
+    from osil.config import load_config
+    from osil.stacking import dagger as DG
+
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
+    cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, ema_decay=0.9,
+                              stagewise_every_epochs=0)
+    assert X.run_dir(cfg) != X.run_dir(dataclasses.replace(cfg, ema_decay=0.0))
+    rolled = []
+    real = DG.collect_rollouts
+    monkeypatch.setattr(DG, "collect_rollouts",
+                        lambda net, *a, **k: rolled.append(net) or real(net, *a, **k))
+    res = X.train_method(cfg, "final_state", progress=False)
+    payload = torch.load(X.checkpoint_path(cfg, "final_state", 1), weights_only=False)
+    for k, v in res.net.state_dict().items():
+        torch.testing.assert_close(v, payload["ema"][k], rtol=0, atol=0)
+    assert any(not torch.equal(payload["ema"][k], payload["model"][k]) for k in payload["ema"])
+    r0 = torch.load(X.checkpoint_path(cfg, "final_state", 0), weights_only=False)
+    for k, v in rolled[0].state_dict().items():  # round 1 rolled out round 0's average
+        torch.testing.assert_close(v, r0["ema"][k], rtol=0, atol=0)
+    loaded = X.load_policy(cfg, "final_state")
+    for k, v in loaded.state_dict().items():
+        torch.testing.assert_close(v, payload["ema"][k], rtol=0, atol=0)

@@ -7,7 +7,7 @@ from osil.particle import experiment as E
 from osil.train import CheckpointError, Trainer, load_checkpoint
 
 
-def _setup(tmp_path, path_name="ck.pt"):
+def _setup(tmp_path, path_name="ck.pt", ema_decay=0.0):
     torch.manual_seed(0)
     model = torch.nn.Linear(3, 1)
     w = torch.tensor([[1.0, -2.0, 0.5]])
@@ -21,7 +21,7 @@ def _setup(tmp_path, path_name="ck.pt"):
 
     return Trainer(model, batch_fn, loss_fn, seed=3, meta={"architecture": "linear"},
                    checkpoint_path=tmp_path / path_name, iterations_per_epoch=10,
-                   checkpoint_every=1, device="cpu", lr=0.05)
+                   checkpoint_every=1, device="cpu", lr=0.05, ema_decay=ema_decay)
 
 
 def test_loss_goes_down_and_history(tmp_path):
@@ -43,6 +43,34 @@ def test_resume_continues_exactly(tmp_path):
     resumed.fit(60, progress=False)
     assert resumed.step() == pytest.approx(next_loss, rel=1e-6)
     assert resumed.history["loss"].tolist() == pytest.approx(straight.history["loss"].tolist())
+
+
+def test_weight_average_follows_its_formula_and_resumes_exactly(tmp_path):
+    off = _setup(tmp_path, "off.pt")
+    assert off.eval_model is off.model
+    t = _setup(tmp_path, "a.pt", ema_decay=0.9)
+    expect = {k: v.clone() for k, v in t.model.state_dict().items()}
+    for _ in range(5):
+        t.step()
+        for k, v in t.model.state_dict().items():
+            expect[k] = 0.9 * expect[k] + 0.1 * v
+    for k, v in t.eval_model.state_dict().items():
+        torch.testing.assert_close(v, expect[k])
+    assert not torch.allclose(t.eval_model.weight, t.model.weight)
+    assert not t.eval_model.weight.requires_grad
+
+    straight = _setup(tmp_path, "b.pt", ema_decay=0.9)
+    straight.fit(40, progress=False)
+    first = _setup(tmp_path, "c.pt", ema_decay=0.9)
+    first.fit(20, progress=False)  # "killed" at 20
+    resumed = _setup(tmp_path, "c.pt", ema_decay=0.9)
+    resumed.fit(40, progress=False)
+    for a, b in zip(resumed.eval_model.parameters(), straight.eval_model.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # the training trajectory does not depend on the average
+    plain = _setup(tmp_path, "d.pt")
+    plain.fit(40, progress=False)
+    torch.testing.assert_close(plain.model.weight, straight.model.weight, rtol=0, atol=0)
 
 
 def test_checkpoint_of_another_architecture_is_refused(tmp_path):

@@ -177,7 +177,7 @@ class SuccessCurve(Callback):
             return
         for split in SPLITS:
             seed = seed_for(self.cfg.seed, "curve", self.architecture, self.n, split, row["epoch"])
-            rate = evaluate(trainer.model, self.datasets, self.n, split, self.episodes, seed)
+            rate = evaluate(trainer.eval_model, self.datasets, self.n, split, self.episodes, seed)
             row[f"{split}_success"] = rate.rate
 
 

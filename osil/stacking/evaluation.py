@@ -403,7 +403,8 @@ class StagewiseCallback(Callback):
     def on_epoch_end(self, trainer, row: dict) -> None:
         if row["epoch"] % self.every:
             return
-        spec = NetSpec.from_net(trainer.model, self.copies, seed_for(self.seed, row["epoch"]))
+        spec = NetSpec.from_net(trainer.eval_model, self.copies,
+                                seed_for(self.seed, row["epoch"]))
         df = evaluate_stagewise(spec, self.demos, self.episodes,
                                 seed_for(self.seed, "stagewise", row["epoch"]),
                                 workers=self.workers, batch_envs=self.batch_envs,

@@ -105,6 +105,8 @@ def run_dir(cfg: StackingConfig) -> Path:
     dcfg = load_config("stacking_data", cfg.data_scale)
     key = {"train": {k: config_dict(cfg)[k] for k in _TRAIN_FIELDS},
            "data": data_key(dcfg)}
+    if cfg.ema_decay:  # only when on: the runs from before the field keep their directory
+        key["train"]["ema_decay"] = cfg.ema_decay
     path = cache_dir() / FAMILY / "policies" / config_hash(key)
     path.mkdir(parents=True, exist_ok=True)
     return path
@@ -177,7 +179,7 @@ def train_method(
     histories, dagger_rows = [], []
     offset, seconds = 0, 0.0
     prev_payload = None
-    net = None
+    net = policy = None  # the network being trained; the one acting (its average with EMA)
     for r in range(rounds_of(cfg, method) + 1):
         if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
             rpath = run_dir(cfg) / f"{_round_stem(cfg, method, r)}_rollouts.pkl"
@@ -185,7 +187,7 @@ def train_method(
                 new, rows = _load_pickle(rpath)
             else:
                 new, rows = DG.collect_rollouts(
-                    net, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
+                    policy, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
                     bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
                     batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r)
                 atomic_write_bytes(rpath, pickle.dumps((new, rows)))
@@ -206,10 +208,11 @@ def train_method(
         trainer = Trainer(net, make_batch_fn(sampler), loss_fn, seed=seed,
                           meta=model_meta(cfg, method, r), checkpoint_path=path,
                           iterations_per_epoch=cfg.iterations_per_epoch, checkpoint_every=1,
-                          callbacks=cbs)
+                          callbacks=cbs, ema_decay=cfg.ema_decay)
         if trainer.iteration == 0 and prev_payload is not None:
             trainer.model.load_state_dict(prev_payload["model"])  # continue from round r-1
             trainer.optimizer.load_state_dict(prev_payload["optimizer"])
+            trainer.reset_ema(prev_payload.get("ema"))  # the average goes on across rounds
         trainer.fit(iterations, progress=progress, desc=f"{method} r{r}")
         prev_payload = trainer.state()
         h = trainer.history.assign(round=r)
@@ -217,9 +220,9 @@ def train_method(
         histories.append(h)
         offset += iterations
         seconds += trainer.train_seconds
-        net = trainer.model
+        net, policy = trainer.model, trainer.eval_model  # the next round rolls out policy
     hist = pd.concat(histories, ignore_index=True)
-    return TrainResult(method, net.eval(), hist, dagger_rows, seconds)
+    return TrainResult(method, policy.eval(), hist, dagger_rows, seconds)
 
 
 def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None
@@ -230,7 +233,8 @@ def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None
     path = Path(path) if path is not None else checkpoint_path(cfg, method, r)
     payload = load_checkpoint(path, model_meta(cfg, method, r))
     net = StackingPolicyNet(net_config(cfg, method))
-    net.load_state_dict(payload["model"])
+    ema = payload.get("ema") if cfg.ema_decay else None
+    net.load_state_dict(ema if ema is not None else payload["model"])  # the acting weights
     return net.eval()
 
 
