@@ -267,12 +267,13 @@ class StackingConfig:
     data_scale: str = "small"
     """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
     methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_discrete",
-                                "snapshot_bc", "final_state_bc")
+                                "dagger_discrete", "snapshot_bc", "final_state_bc")
     """Variants: ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
     ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger),
-    ``bc_discrete`` (``bc`` with the discretised cross-entropy head, whatever ``action_head``
-    says: the measurement behind the default head), ``snapshot_bc`` / ``final_state_bc`` (the
-    BC pre-training of ``snapshot`` / ``final_state`` evaluated on its own; no extra training)."""
+    ``bc_discrete`` / ``dagger_discrete`` (``bc`` / ``dagger`` with the discretised
+    cross-entropy head, whatever ``action_head`` says: the measurement behind the default
+    head), ``snapshot_bc`` / ``final_state_bc`` (the BC pre-training of ``snapshot`` /
+    ``final_state`` evaluated on its own; no extra training)."""
     max_stages: int | None = None
     """Train and evaluate only on the data's tasks with at most this many stages (None: all).
     The ``small`` preset uses 2 so that its budget is spent on the stage counts it can learn."""
@@ -353,18 +354,21 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: sized for ~1.5-2 h of notebook 03 on 2 cores, by measurement (2026-12-13, 1
-    # thread): 69-81 ms per iteration for every conditioning and head on the <= 2-stage tasks;
-    # BC alone on ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k
-    # iterations, so the old 3000 iterations could not learn. Two processes train side by
-    # side: (bc, dagger, bc_discrete) and (snapshot, final_state), ~60-80 min each incl.
-    # evaluation (20 episodes per task: >= 100 per stage count and split; ~5 min per policy on
-    # one worker). One DAgger round (5k iterations, ~9 min with its rollouts) is what the
-    # 2-hour budget leaves. Temporal dropout 0.8, not the paper's 0.95 (see dropout_p): BC on
-    # the full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40 stage-2
-    # episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
+    # small: sized for ~2 h of notebook 03 on 2 cores, by measurement (2026-12-13, 1 thread):
+    # 69-81 ms per iteration for every conditioning and head on the <= 2-stage tasks before
+    # the network speed-ups of session 4 (~1.3x since); BC alone on ten 1-stage layouts
+    # reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so the old 3000
+    # iterations could not learn. Two processes train side by side (each with two of the
+    # four training runs: full l2, full CE, Snapshot, Final state), each run ~45-60 min
+    # incl. its evaluations (20 episodes per task: >= 100 per stage count and split; ~5-12
+    # min per policy on one worker). Two DAgger rounds of 5k iterations (~10 min each with
+    # their rollouts): the full-demonstration policy with the CE head went from 35.2% (BC) to
+    # 92.0% on two-stage training tasks after round 2 (stage-wise 57% / 45% after round 1,
+    # 100% / 90% after round 2). Temporal dropout 0.8, not the paper's 0.95 (see dropout_p):
+    # BC on the full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40
+    # stage-2 episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
     small = StackingConfig(
-        max_stages=2, bc_iterations=15_000, dagger_rounds=1, dagger_iterations=5_000,
+        max_stages=2, bc_iterations=15_000, dagger_rounds=2, dagger_iterations=5_000,
         stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2, dropout_p=0.8,
     )
     ci = dataclasses.replace(

@@ -299,9 +299,9 @@ def test_training_groups_keep_a_shared_pretraining_together():
     for n in (1, 2, 3, 10):
         groups = X.training_groups(cfg, methods, n)
         assert sorted(m for g in groups for m in g) == sorted(methods)  # each exactly once
-        assert len(groups) == min(n, 4)  # 4 runs for 7 methods: a DAgger run's BC shares it
+        assert len(groups) == min(n, 4)  # 4 runs for 8 methods: a DAgger run's BC shares it
         for bc, dagger in [("bc", "dagger"), ("snapshot_bc", "snapshot"),
-                           ("final_state_bc", "final_state")]:
+                           ("final_state_bc", "final_state"), ("bc_discrete", "dagger_discrete")]:
             (g,) = [g for g in groups if bc in g]
             assert dagger in g and g.index(bc) < g.index(dagger)
     # the heads differ, so bc_discrete is its own run with its own files
@@ -309,6 +309,7 @@ def test_training_groups_keep_a_shared_pretraining_together():
     assert X.net_config(cfg, "bc").action_head == cfg.action_head == "continuous"
     paths = {m: X.checkpoint_path(cfg, m, 0) for m in methods}
     assert paths["bc"] == paths["dagger"] and paths["snapshot_bc"] == paths["snapshot"]
+    assert paths["bc_discrete"] == paths["dagger_discrete"] != paths["bc"]
     assert len(set(paths.values())) == 4
     with pytest.raises(ValueError, match="unknown method"):
         X.run(cfg, methods=["bc", "dagr"])

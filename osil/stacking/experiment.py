@@ -3,7 +3,8 @@ Final-state policies, evaluate them and the scripted Demo policy, compare with t
 
 Methods (section 5): ``bc`` = full demonstration (temporal dropout), behavioural cloning;
 ``dagger`` = full, DAgger; ``snapshot`` = stage-end frames, DAgger; ``final_state`` = last frame,
-DAgger; ``bc_discrete`` = ``bc`` with the discretised cross-entropy head (the head comparison);
+DAgger; ``bc_discrete`` / ``dagger_discrete`` = ``bc`` / ``dagger`` with the discretised
+cross-entropy head (the head comparison; they share their BC pre-training);
 ``snapshot_bc`` / ``final_state_bc`` = the BC pre-training of ``snapshot`` / ``final_state`` (their
 round 0, evaluated as a policy of its own: what DAgger changed).
 Every DAgger variant starts from BC pre-training with its own conditioning (``round 0``; ``bc``
@@ -48,11 +49,13 @@ METHODS = {
     "snapshot": {"conditioning": "snapshot", "dagger": True},
     "final_state": {"conditioning": "final_state", "dagger": True},
     "bc_discrete": {"conditioning": "full", "dagger": False, "action_head": "discrete"},
+    "dagger_discrete": {"conditioning": "full", "dagger": True, "action_head": "discrete"},
     "snapshot_bc": {"conditioning": "snapshot", "dagger": False},
     "final_state_bc": {"conditioning": "final_state", "dagger": False},
 }
 PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot",
           "final_state": "Final state", "bc_discrete": "BC (CE head)",
+          "dagger_discrete": "DAGGER (CE head)",
           "snapshot_bc": "Snapshot (BC)", "final_state_bc": "Final state (BC)"}
 _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
                  "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
