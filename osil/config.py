@@ -306,6 +306,10 @@ class StackingConfig:
     """Rollouts per training task per DAgger round."""
     dagger_iterations: int = 1500
     """Training iterations per DAgger round."""
+    eval_dagger_rounds: bool = True
+    """Also evaluate every DAgger method's policy after each round before its last (its round 0
+    is its BC partner's evaluation): the "success by round" table of notebook 03. Costs one
+    evaluation per intermediate round and method (none with one round)."""
     ema_decay: float = 0.0
     """> 0: act with an exponential moving average of the weights (Polyak averaging, updated
     after every step with this decay; it spans ~1/(1 - decay) iterations) instead of the last

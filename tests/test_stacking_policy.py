@@ -458,3 +458,33 @@ def test_with_a_weight_average_the_policy_that_acts_is_the_average(tmp_path, mon
     loaded = X.load_policy(cfg, "final_state")
     for k, v in loaded.state_dict().items():
         torch.testing.assert_close(v, payload["ema"][k], rtol=0, atol=0)
+
+
+def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_rounds_between(
+        tmp_path, monkeypatch):
+    import dataclasses
+
+    from osil.config import load_config
+
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
+    assert X.bc_partner("dagger") == "bc" and X.bc_partner("dagger_discrete") == "bc_discrete"
+    assert X.bc_partner("snapshot") == "snapshot_bc"
+    cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
+                              dagger_rounds=2, stagewise_every_epochs=0,
+                              methods=("final_state_bc", "final_state"))
+    res = X.run(cfg, progress=False)
+    r = res.rounds
+    assert sorted(r["round"].unique()) == [0, 1, 2] and set(r["method"]) == {"final_state"}
+    cols = ["task", "episode", "outcome", "success"]
+    ev = res.evaluations
+    pd.testing.assert_frame_equal(
+        r[r["round"] == 0][cols].reset_index(drop=True),
+        ev[ev["method"] == "final_state_bc"][cols].reset_index(drop=True))
+    pd.testing.assert_frame_equal(
+        r[r["round"] == 2][cols].reset_index(drop=True),
+        ev[ev["method"] == "final_state"][cols].reset_index(drop=True))
+    one = X.load_policy(cfg, "final_state", X.checkpoint_path(cfg, "final_state", 1), round_=1)
+    again = X.evaluate_method(cfg, "final_state", one, X.load_data(cfg, progress=False),
+                              progress=False)
+    pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
+                                  again[cols].reset_index(drop=True))

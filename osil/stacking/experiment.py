@@ -228,11 +228,12 @@ def train_method(
     return TrainResult(method, policy.eval(), hist, dagger_rows, seconds)
 
 
-def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None
-                ) -> StackingPolicyNet:
-    """The trained policy of ``method`` (its last round's checkpoint); CheckpointError when the
-    file belongs to another architecture or variant."""
-    r = rounds_of(cfg, method)
+def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None,
+                round_: int | None = None) -> StackingPolicyNet:
+    """The trained policy of ``method`` (its last round's checkpoint, or ``path`` written for
+    ``round_``); CheckpointError when the file belongs to another architecture, variant or
+    round."""
+    r = rounds_of(cfg, method) if round_ is None else round_
     path = Path(path) if path is not None else checkpoint_path(cfg, method, r)
     payload = load_checkpoint(path, model_meta(cfg, method, r))
     net = StackingPolicyNet(net_config(cfg, method))
@@ -279,6 +280,45 @@ def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
 class Results:
     evaluations: pd.DataFrame  # one row per episode, column ``method`` (incl. "demo")
     trained: dict  # method -> TrainResult
+    rounds: pd.DataFrame | None = None  # DAgger methods after every round (:func:`by_round`)
+
+
+def bc_partner(method: str) -> str | None:
+    """The BC method whose policy is ``method``'s round 0 (same conditioning and head)."""
+    spec = METHODS[method]
+    for m, other in METHODS.items():
+        if (not other["dagger"] and other["conditioning"] == spec["conditioning"]
+                and other.get("action_head") == spec.get("action_head")):
+            return m
+    return None
+
+
+def evaluate_earlier_rounds(cfg: StackingConfig, method: str, data: StackingData,
+                            progress: bool = True) -> pd.DataFrame:
+    """Evaluations (as :func:`evaluate_method`) of ``method``'s policy after each DAgger round
+    before its last (1 .. dagger_rounds - 1), column ``round``; empty for BC methods."""
+    out = [evaluate_method(cfg, method, load_policy(cfg, method, checkpoint_path(cfg, method, r),
+                                                    round_=r), data, progress).assign(round=r)
+           for r in range(1, rounds_of(cfg, method))]
+    return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
+
+
+def by_round(cfg: StackingConfig, evals: pd.DataFrame, data: StackingData,
+             progress: bool = True) -> pd.DataFrame:
+    """Every DAgger method of ``evals`` after every round: round 0 is its BC partner's
+    evaluation (the same checkpoint; needs that method in ``evals``), the last round its own,
+    the rounds between evaluated (cached) by :func:`evaluate_earlier_rounds`. One row per
+    episode, columns ``method`` (the DAgger method) and ``round``."""
+    parts = []
+    for m in evals["method"].unique():
+        if m not in METHODS or not METHODS[m]["dagger"]:
+            continue
+        bc = bc_partner(m)
+        if bc in set(evals["method"]):
+            parts.append(evals[evals["method"] == bc].assign(method=m, round=0))
+        parts.append(evaluate_earlier_rounds(cfg, m, data, progress))
+        parts.append(evals[evals["method"] == m].assign(round=rounds_of(cfg, m)))
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
 
 def _cost(cfg: StackingConfig, method: str) -> float:
@@ -318,6 +358,8 @@ def _train_group(cfg: StackingConfig, methods: Sequence[str], log_path: str) -> 
         for m in methods:
             tr = train_method(cfg, m, data, progress=True)
             evaluate_method(cfg, m, tr.net, data, progress=True)
+            if cfg.eval_dagger_rounds:
+                evaluate_earlier_rounds(cfg, m, data, progress=True)
             print(f"{m}: done ({tr.train_seconds / 60:.1f} min of training)", flush=True)
 
 
@@ -367,7 +409,9 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
     for m in methods:
         trained[m] = train_method(cfg, m, data, callbacks_for, progress)
         evals.append(evaluate_method(cfg, m, trained[m].net, data, progress))
-    return Results(pd.concat(evals, ignore_index=True), trained)
+    evals = pd.concat(evals, ignore_index=True)
+    rounds = by_round(cfg, evals, data, progress) if cfg.eval_dagger_rounds else None
+    return Results(evals, trained, rounds)
 
 
 # ------------------------------------------------------------------------------ tables
@@ -419,8 +463,9 @@ def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
 
 
 __all__ = [
-    "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "beside_paper",
-    "breakdown_beside_paper", "checkpoint_path", "evaluate_demo", "evaluate_method",
+    "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "beside_paper",
+    "breakdown_beside_paper", "by_round", "checkpoint_path", "evaluate_demo",
+    "evaluate_earlier_rounds", "evaluate_method",
     "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
     "success_by_stages", "train_method", "training_groups",
 ]
