@@ -285,8 +285,11 @@ class StackingConfig:
     """Manipulation network MLP widths (paper: not stated; 256 x 2 in the network default)."""
     action_head: str = "continuous"
     """``continuous`` (l2 on the noise-free action; ensembles average means) or ``discrete``
-    (cross-entropy over ``bins``; ensembles average distributions). Default by measurement: a
-    prototype found l2 far ahead of 11-bin CE at a CPU budget."""
+    (cross-entropy over ``bins``; ensembles average distributions). Measured at ``small`` for
+    the full demonstration (two-stage training tasks, n = 400): BC 35.2% with CE against 6.0%
+    with l2, DAGGER (2 rounds) 92.0% against 18.2%; Final state and Snapshot were trained with
+    l2 only. The default stays ``continuous`` until they are measured with CE too (the
+    ``bc_discrete`` / ``dagger_discrete`` methods use CE whatever this says)."""
     bins: tuple[int, ...] = (11, 11, 11, 2)
     """Bins per action dimension of the discrete head."""
     dropout_p: float = 0.95
