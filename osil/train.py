@@ -125,6 +125,9 @@ class Trainer:
         self.ema_model: torch.nn.Module | None = None
         if self.ema_decay > 0:
             self.ema_model = copy.deepcopy(self.model).eval().requires_grad_(False)
+            # the tensors stay the same objects (state dicts load in place): pair them once
+            self._ema_params = (list(self.ema_model.parameters()), list(self.model.parameters()))
+            self._ema_buffers = list(zip(self.ema_model.buffers(), self.model.buffers()))
         self.iteration = 0
         self.rows: list[dict[str, Any]] = []
         self.train_seconds = 0.0
@@ -186,9 +189,8 @@ class Trainer:
         self.optimizer.step()
         if self.ema_model is not None:
             with torch.no_grad():
-                ema, cur = list(self.ema_model.parameters()), list(self.model.parameters())
-                torch._foreach_lerp_(ema, cur, 1.0 - self.ema_decay)
-                for eb, b in zip(self.ema_model.buffers(), self.model.buffers()):
+                torch._foreach_lerp_(*self._ema_params, 1.0 - self.ema_decay)
+                for eb, b in self._ema_buffers:
                     eb.copy_(b)
         self.iteration += 1
         return float(loss.detach())

@@ -297,8 +297,8 @@ def evaluate_earlier_rounds(cfg: StackingConfig, method: str, data: StackingData
                             progress: bool = True) -> pd.DataFrame:
     """Evaluations (as :func:`evaluate_method`) of ``method``'s policy after each DAgger round
     before its last (1 .. dagger_rounds - 1), column ``round``; empty for BC methods."""
-    out = [evaluate_method(cfg, method, load_policy(cfg, method, checkpoint_path(cfg, method, r),
-                                                    round_=r), data, progress).assign(round=r)
+    out = [evaluate_method(cfg, method, load_policy(cfg, method, round_=r), data,
+                           progress).assign(round=r)
            for r in range(1, rounds_of(cfg, method))]
     return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
 
