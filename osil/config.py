@@ -266,14 +266,15 @@ class StackingConfig:
 
     data_scale: str = "small"
     """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
-    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_discrete",
-                                "dagger_discrete", "snapshot_bc", "final_state_bc")
+    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_continuous",
+                                "dagger_continuous", "snapshot_bc", "final_state_bc")
     """Variants: ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
-    ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger),
-    ``bc_discrete`` / ``dagger_discrete`` (``bc`` / ``dagger`` with the discretised
-    cross-entropy head, whatever ``action_head`` says: the measurement behind the default
-    head), ``snapshot_bc`` / ``final_state_bc`` (the BC pre-training of ``snapshot`` /
-    ``final_state`` evaluated on its own; no extra training)."""
+    ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger), all four with
+    ``action_head``; ``bc_continuous`` / ``dagger_continuous`` and ``bc_discrete`` /
+    ``dagger_discrete`` (``bc`` / ``dagger`` with the l2 / the cross-entropy head whatever
+    ``action_head`` says: the measurement behind the default head), ``snapshot_bc`` /
+    ``final_state_bc`` (the BC pre-training of ``snapshot`` / ``final_state`` evaluated on its
+    own; no extra training)."""
     max_stages: int | None = None
     """Train and evaluate only on the data's tasks with at most this many stages (None: all).
     The ``small`` preset uses 2 so that its budget is spent on the stage counts it can learn."""
@@ -283,13 +284,14 @@ class StackingConfig:
     """Query heads of the attention layers."""
     hidden: tuple[int, ...] = (128, 128)
     """Manipulation network MLP widths (paper: not stated; 256 x 2 in the network default)."""
-    action_head: str = "continuous"
-    """``continuous`` (l2 on the noise-free action; ensembles average means) or ``discrete``
-    (cross-entropy over ``bins``; ensembles average distributions). Measured at ``small`` for
-    the full demonstration (two-stage training tasks, n = 400): BC 35.2% with CE against 6.0%
-    with l2, DAGGER (2 rounds) 92.0% against 18.2%; Final state and Snapshot were trained with
-    l2 only. The default stays ``continuous`` until they are measured with CE too (the
-    ``bc_discrete`` / ``dagger_discrete`` methods use CE whatever this says)."""
+    action_head: str = "discrete"
+    """``discrete`` (cross-entropy over ``bins`` per dimension; ensembles average distributions;
+    the greedy action is the most likely bin) or ``continuous`` (l2 on the noise-free action;
+    ensembles average means). Default by measurement at ``small`` (full demonstration, 15k BC
+    iterations, no weight averaging; train 1 stage n = 200 / train 2 stages n = 400 / test 2
+    stages n = 120): BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2; DAGGER
+    after 2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%. (l2 caught up only with twice
+    the BC budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
     bins: tuple[int, ...] = (11, 11, 11, 2)
     """Bins per action dimension of the discrete head."""
     dropout_p: float = 0.95
@@ -374,16 +376,20 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # 100% / 90% after round 2). Temporal dropout 0.8, not the paper's 0.95 (see dropout_p):
     # BC on the full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40
     # stage-2 episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
+    # Weight averaging (ema_decay 0.999) because single end-of-round checkpoints swing by tens
+    # of points: l2 BC from 15k to 30k iterations, stage-wise stage 2 (n = 40) every 2.5k,
+    # average against last iterate: 30/20, 50/42.5, 55/57.5, 80/42.5, 67.5/57.5, 67.5/60.
     small = StackingConfig(
         max_stages=2, bc_iterations=15_000, dagger_rounds=2, dagger_iterations=5_000,
         stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2, dropout_p=0.8,
+        ema_decay=0.999,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
         bc_iterations=40, dagger_rounds=1, dagger_episodes_per_task=2, dagger_iterations=20,
         iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
         eval_episodes_per_task=2, eval_workers=1, batch_envs=8, max_stages=None,
-        train_workers=1,
+        train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
     )
     paper = dataclasses.replace(
         small, data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64, bc_iterations=100_000,

@@ -301,15 +301,17 @@ def test_training_groups_keep_a_shared_pretraining_together():
         assert sorted(m for g in groups for m in g) == sorted(methods)  # each exactly once
         assert len(groups) == min(n, 4)  # 4 runs for 8 methods: a DAgger run's BC shares it
         for bc, dagger in [("bc", "dagger"), ("snapshot_bc", "snapshot"),
-                           ("final_state_bc", "final_state"), ("bc_discrete", "dagger_discrete")]:
+                           ("final_state_bc", "final_state"),
+                           ("bc_continuous", "dagger_continuous")]:
             (g,) = [g for g in groups if bc in g]
             assert dagger in g and g.index(bc) < g.index(dagger)
-    # the heads differ, so bc_discrete is its own run with its own files
-    assert X.net_config(cfg, "bc_discrete").action_head == "discrete"
-    assert X.net_config(cfg, "bc").action_head == cfg.action_head == "continuous"
-    paths = {m: X.checkpoint_path(cfg, m, 0) for m in methods}
+    # the heads differ, so bc_continuous is its own run with its own files
+    assert X.net_config(cfg, "bc_continuous").action_head == "continuous"
+    assert X.net_config(cfg, "bc").action_head == cfg.action_head == "discrete"
+    paths = {m: X.checkpoint_path(cfg, m, 0) for m in [*methods, "bc_discrete"]}
     assert paths["bc"] == paths["dagger"] and paths["snapshot_bc"] == paths["snapshot"]
-    assert paths["bc_discrete"] == paths["dagger_discrete"] != paths["bc"]
+    assert paths["bc_continuous"] == paths["dagger_continuous"] != paths["bc"]
+    assert paths["bc_discrete"] == paths["bc"]  # the default head's pinned name: the same run
     assert len(set(paths.values())) == 4
     with pytest.raises(ValueError, match="unknown method"):
         X.run(cfg, methods=["bc", "dagr"])
@@ -468,6 +470,7 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
     assert X.bc_partner("dagger") == "bc" and X.bc_partner("dagger_discrete") == "bc_discrete"
+    assert X.bc_partner("dagger_continuous") == "bc_continuous"
     assert X.bc_partner("snapshot") == "snapshot_bc"
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
                               dagger_rounds=2, stagewise_every_epochs=0,
@@ -488,3 +491,31 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
                               progress=False)
     pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
                                   again[cols].reset_index(drop=True))
+
+
+def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_once():
+    import dataclasses
+
+    from osil.config import load_config
+
+    rng = np.random.default_rng(0)
+    rows = []
+    for m in ["bc", "bc_discrete", "dagger", "bc_continuous", "dagger_continuous", "snapshot"]:
+        for i in range(6):
+            rows.append({"method": m, "split": "train", "stages": 1, "task": "ab", "episode": i,
+                         "success": bool(rng.integers(2)), "outcome": "success"})
+    evals = pd.DataFrame(rows)
+    evals["outcome"] = np.where(evals["success"], "success", "recoverable failure")
+    cfg = load_config("stacking", "small")  # action_head = discrete: bc == bc_discrete
+    t = X.head_comparison(cfg, evals).reset_index()
+    assert sorted(zip(t["algorithm"], t["head"])) == [("BC", "CE"), ("BC", "l2"),
+                                                       ("DAGGER", "CE"), ("DAGGER", "l2")]
+    got = t.set_index(["algorithm", "head"])["success"]
+    for (algo, head), m in {("BC", "l2"): "bc_continuous", ("DAGGER", "CE"): "dagger",
+                            ("DAGGER", "l2"): "dagger_continuous", ("BC", "CE"): "bc"}.items():
+        assert got[(algo, head)] == pytest.approx(evals[evals["method"] == m]["success"].mean())
+    assert (t["episodes"] == 6).all()
+    # with the l2 default, bc is the l2 policy and bc_continuous the same one again
+    l2 = dataclasses.replace(cfg, action_head="continuous")
+    t2 = X.head_comparison(l2, evals[evals["method"].isin(["bc", "bc_continuous"])]).reset_index()
+    assert list(zip(t2["algorithm"], t2["head"])) == [("BC", "l2")]

@@ -3,8 +3,10 @@ Final-state policies, evaluate them and the scripted Demo policy, compare with t
 
 Methods (section 5): ``bc`` = full demonstration (temporal dropout), behavioural cloning;
 ``dagger`` = full, DAgger; ``snapshot`` = stage-end frames, DAgger; ``final_state`` = last frame,
-DAgger; ``bc_discrete`` / ``dagger_discrete`` = ``bc`` / ``dagger`` with the discretised
-cross-entropy head (the head comparison; they share their BC pre-training);
+DAgger (all four with ``StackingConfig.action_head``); ``bc_discrete`` / ``dagger_discrete`` and
+``bc_continuous`` / ``dagger_continuous`` = ``bc`` / ``dagger`` with the discretised cross-entropy
+head / the l2 head whatever ``action_head`` says (the head comparison, :func:`head_comparison`;
+each pair shares its BC pre-training, and the pair of the default head shares ``bc``'s files);
 ``snapshot_bc`` / ``final_state_bc`` = the BC pre-training of ``snapshot`` / ``final_state`` (their
 round 0, evaluated as a policy of its own: what DAgger changed).
 Every DAgger variant starts from BC pre-training with its own conditioning (``round 0``; ``bc``
@@ -50,12 +52,15 @@ METHODS = {
     "final_state": {"conditioning": "final_state", "dagger": True},
     "bc_discrete": {"conditioning": "full", "dagger": False, "action_head": "discrete"},
     "dagger_discrete": {"conditioning": "full", "dagger": True, "action_head": "discrete"},
+    "bc_continuous": {"conditioning": "full", "dagger": False, "action_head": "continuous"},
+    "dagger_continuous": {"conditioning": "full", "dagger": True, "action_head": "continuous"},
     "snapshot_bc": {"conditioning": "snapshot", "dagger": False},
     "final_state_bc": {"conditioning": "final_state", "dagger": False},
 }
 PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot",
           "final_state": "Final state", "bc_discrete": "BC (CE head)",
-          "dagger_discrete": "DAGGER (CE head)",
+          "dagger_discrete": "DAGGER (CE head)", "bc_continuous": "BC (l2 head)",
+          "dagger_continuous": "DAGGER (l2 head)",
           "snapshot_bc": "Snapshot (BC)", "final_state_bc": "Final state (BC)"}
 _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
                  "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
@@ -452,6 +457,26 @@ def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
     return out.loc[[s for s in out.index if s in ours]]  # the stage counts we evaluated
 
 
+def head_comparison(cfg: StackingConfig, evals: pd.DataFrame) -> pd.DataFrame:
+    """BC and DAGGER on the full demonstration with each action head: success, 95% interval,
+    episodes per split, stages, ``algorithm`` (BC / DAGGER) and ``head`` (``l2`` / ``CE``), from
+    whichever full-demonstration methods ``evals`` holds (``bc`` and ``bc_discrete`` are one
+    policy when ``action_head`` is ``discrete``: it appears once)."""
+    parts, seen = [], set()
+    for m in evals["method"].unique():
+        if m not in METHODS or METHODS[m]["conditioning"] != "full":
+            continue
+        key = ("DAGGER" if METHODS[m]["dagger"] else "BC",
+               {"continuous": "l2", "discrete": "CE"}[net_config(cfg, m).action_head])
+        if key not in seen:
+            seen.add(key)
+            parts.append(evals[evals["method"] == m].assign(algorithm=key[0], head=key[1]))
+    if not parts:
+        return pd.DataFrame()
+    return EV.success_table(pd.concat(parts, ignore_index=True),
+                            by=("split", "stages", "algorithm", "head"))
+
+
 def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
     """Outcome classes (%) by stages for ``method`` beside the paper's Tables 7-11."""
     ours = EV.outcome_breakdown(evals[evals["method"] == method])
@@ -465,7 +490,7 @@ def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
 __all__ = [
     "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "beside_paper",
     "breakdown_beside_paper", "by_round", "checkpoint_path", "evaluate_demo",
-    "evaluate_earlier_rounds", "evaluate_method",
+    "evaluate_earlier_rounds", "evaluate_method", "head_comparison",
     "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
     "success_by_stages", "train_method", "training_groups",
 ]
