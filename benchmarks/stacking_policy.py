@@ -7,9 +7,12 @@ Prints, measured in this run:
 * training samples/s (T=50 downsampled steps, 10 blocks, 64 observations over 8
   demonstrations, paper-size network D=64) at 1 and 2 torch threads;
 * ms per action with the demonstration embedding cached (10-copy ensemble);
-* policy time per environment step when 16 environments share one forward vs one at a time;
+* policy time per environment step when 16 environments share one forward vs one at a time,
+  with the evaluation's 10-copy ensemble (what notebook 03 runs) and with one copy;
 * evaluation episodes/s end to end (untrained policy: episodes run to the time limit) with 1 and
-  2 worker processes.
+  2 worker processes: the first call (2 workers: includes starting the pool) and a second one
+  (the pool of ``osil.stacking.dataset.worker_pool`` already running, as for every evaluation
+  after the first in a notebook).
 
 On a shared CPU the numbers move with the other jobs' load: compare ratios within one run.
 """
@@ -66,7 +69,7 @@ def scripted_demos(layout: str, n: int):
     return out
 
 
-def acting(demos, reps: int) -> dict:
+def acting(demos, reps: int, copies: int = 10) -> dict:
     from osil.stacking.network import StackingNetConfig, StackingPolicyNet
     from osil.stacking.policy import LearnedPolicy
 
@@ -74,7 +77,7 @@ def acting(demos, reps: int) -> dict:
     torch.manual_seed(0)
     net = StackingPolicyNet(StackingNetConfig(D=64, action_head="continuous")).eval()
     conds = [demos[i % len(demos)] for i in range(16)]
-    pol = LearnedPolicy(net, conds, copies=10, seed=0)
+    pol = LearnedPolicy(net, conds, copies=copies, seed=0)
     obs = [{"block_rel": d.obs["block_rel"][0], "gripper_state": d.obs["gripper_state"][0]}
            for d in conds]
     pol.act(obs[:1], [0])
@@ -116,17 +119,21 @@ def main(argv=None):
     print(f"training samples/s  1 thread {t1:7.1f}   2 threads {t2:7.1f}   ratio 2/1 "
           f"{t2 / t1:.2f}")
     demos = scripted_demos("ab c", 2)
-    a = acting(demos, args.reps)
-    print(f"ms per action (embedding cached, 10 copies)      {a['ms_per_action']:.2f}")
-    print(f"policy ms per env step: alone {a['ms_per_env_step_alone']:.2f}   16 batched "
-          f"{a['ms_per_env_step_batched16']:.2f}   speed-up "
-          f"{a['ms_per_env_step_alone'] / a['ms_per_env_step_batched16']:.1f}x")
-    e1 = evaluation_rate(demos, args.episodes, 1)
-    e2 = evaluation_rate(demos, args.episodes, 2)
-    print(f"evaluation episodes/s  1 worker {e1['episodes_per_s']:.2f}   2 workers "
-          f"{e2['episodes_per_s']:.2f}   ratio {e2['episodes_per_s'] / e1['episodes_per_s']:.2f}"
-          f"   (1 worker: policy {e1['policy_s']:.1f} s, env {e1['env_s']:.1f} s, "
-          f"{e1['steps']} env steps)")
+    for copies in (10, 1):
+        a = acting(demos, args.reps, copies)
+        print(f"ms per action (embedding cached, {copies:2d} copies)      "
+              f"{a['ms_per_action']:.2f}")
+        print(f"policy ms per env step ({copies:2d} copies): alone "
+              f"{a['ms_per_env_step_alone']:.2f}   16 batched "
+              f"{a['ms_per_env_step_batched16']:.2f}   speed-up "
+              f"{a['ms_per_env_step_alone'] / a['ms_per_env_step_batched16']:.1f}x")
+    for call in ("first", "second"):  # second: the 2-worker pool is already running
+        e1 = evaluation_rate(demos, args.episodes, 1)
+        e2 = evaluation_rate(demos, args.episodes, 2)
+        print(f"evaluation episodes/s ({call} call)  1 worker {e1['episodes_per_s']:.2f}   "
+              f"2 workers {e2['episodes_per_s']:.2f}   ratio "
+              f"{e2['episodes_per_s'] / e1['episodes_per_s']:.2f}   (1 worker: policy "
+              f"{e1['policy_s']:.1f} s, env {e1['env_s']:.1f} s, {e1['steps']} env steps)")
     torch.set_num_threads(1)
 
 
