@@ -519,3 +519,31 @@ def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_onc
     l2 = dataclasses.replace(cfg, action_head="continuous")
     t2 = X.head_comparison(l2, evals[evals["method"].isin(["bc", "bc_continuous"])]).reset_index()
     assert list(zip(t2["algorithm"], t2["head"])) == [("BC", "l2")]
+
+
+def test_an_environment_serves_every_layout_of_its_block_count_with_the_same_episodes(
+        monkeypatch):
+    """Lockstep slots reuse a finished environment for the next episode with as many blocks
+    (StackingTask.set_layout): every episode comes out as in a fresh environment."""
+    from osil.stacking.task import load
+
+    demos = {"ab_c": [layout_demo("ab c", 0)], "a_bc": [layout_demo("a bc", 0)],
+             "abc": [layout_demo("abc", 0)], "ab": [layout_demo("ab", 0)]}
+    eps = EV.make_episodes(demos, 2, seed=3)  # a_bc x2, ab x2, ab_c x2, abc x2
+    built = []
+    real_new_env = EV._new_env
+    monkeypatch.setattr(EV, "_new_env", lambda lay, *a: built.append(lay) or real_new_env(lay, *a))
+    pooled, _ = EV.run_episodes(EV.ScriptedSpec(0.1), eps, batch_envs=2)
+    assert sorted(built) == ["a bc", "a bc", "ab", "ab"]  # ab c and abc reused a bc's two
+    monkeypatch.setattr(EV, "_new_env", real_new_env)
+    fresh = [EV.run_episodes(EV.ScriptedSpec(0.1), [ep], batch_envs=1)[0][0] for ep in eps]
+    key = ["task", "episode", "outcome", "success", "steps", "stages_completed", "stage_ends"]
+    assert [[r[k] for k in key] for r in pooled] == [[r[k] for k in key] for r in fresh]
+    assert [r["stages_completed"] for r in pooled] == [1, 1, 1, 1, 1, 1, 2, 2]
+    env = load("ab c", seed=0)
+    env.task.set_start_stage(1)
+    env.task.set_layout("abc")
+    assert env.task.start_stage == 0 and env.task.time_limit_steps == 2 * env.task.steps_per_stage
+    assert env.task.layout.num_stages == 2
+    with pytest.raises(ValueError, match="has 2 blocks but this environment was built for 3"):
+        env.task.set_layout("ab")

@@ -136,6 +136,12 @@ def _new_env(layout: str, seed: int, start_stage: int):
     return load(layout, seed=seed, start_stage=start_stage)
 
 
+def _num_blocks(ep: dict) -> int:
+    if "blocks" in ep:
+        return int(ep["blocks"])
+    return layout_of(ep["layout"].replace(" ", "_")).num_blocks
+
+
 def run_lockstep(
     actor: _Actor,
     episodes: Sequence[dict],
@@ -158,11 +164,15 @@ def run_lockstep(
     """
     from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy
 
-    pending = list(range(len(episodes)))[::-1]
-    free_envs: dict[str, list] = {}
-    # episodes of each layout not yet started: an environment whose layout has none left is
-    # closed, not pooled (an evaluation over 36 layouts held ~500 environments, 10-13 GB, before)
-    left = Counter(ep["layout"] for ep in episodes)
+    # Episodes start grouped by block count (rows still come back in episode order), and a
+    # finished environment waits for the next episode with as many blocks, whatever its layout
+    # (``StackingTask.set_layout``): building one costs ~0.2 s, and an evaluation over 36
+    # layouts at 16 lockstep slots built ~580 when environments served one layout. An
+    # environment no episode left can use is closed, not pooled (~500 kept environments held
+    # 10-13 GB), so about two block counts' worth are alive at a time.
+    pending = sorted(range(len(episodes)), key=lambda e: (_num_blocks(episodes[e]), e))[::-1]
+    free_envs: dict[int, list] = {}
+    left = Counter(_num_blocks(ep) for ep in episodes)  # episodes not yet started, per count
 
     def _close(env) -> None:
         close = getattr(env, "close", None)
@@ -176,14 +186,16 @@ def run_lockstep(
         e = pending.pop()
         ep = episodes[e]
         k = int(ep.get("start_stage", 0))
-        pool = free_envs.setdefault(ep["layout"], [])
-        left[ep["layout"]] -= 1
+        n = _num_blocks(ep)
+        pool = free_envs.setdefault(n, [])
+        left[n] -= 1
         if pool:
             env = pool.pop()
+            env.task.set_layout(ep["layout"])
             env.random_state.seed(int(ep["seed"]) % (2**32))
         else:
             env = _new_env(ep["layout"], int(ep["seed"]) % (2**32), k)
-        if not left[ep["layout"]]:
+        if not left[n]:
             while pool:
                 _close(pool.pop())
         env.task.set_start_stage(k)
@@ -228,8 +240,8 @@ def run_lockstep(
                 "labels": np.asarray(labels, np.float32).reshape(-1, 4),
             }
         rows[st["e"]] = row
-        if left[ep["layout"]]:
-            free_envs.setdefault(ep["layout"], []).append(env)
+        if left[_num_blocks(ep)]:
+            free_envs.setdefault(_num_blocks(ep), []).append(env)
         else:
             _close(env)
 

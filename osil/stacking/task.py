@@ -229,6 +229,27 @@ class StackingTask(composer.Task):
                           entities.TABLE_POS[1] + entities.TABLE_HALF[1]),
         )
 
+    def set_layout(self, layout: str | Layout) -> None:
+        """Stack ``layout`` from the next episode on, in this already compiled world (the MJCF
+        depends on the number of blocks only, so an environment can serve every layout with as
+        many blocks without the ~0.2 s of building another). The start stage goes back to 0.
+        Raises ``ValueError`` for a layout with another number of blocks."""
+        layout = _as_layout(layout)
+        if layout.num_blocks != self.layout.num_blocks:
+            raise ValueError(
+                f"layout {str(layout)!r} has {layout.num_blocks} blocks but this environment was "
+                f"built for {self.layout.num_blocks}: build one for it with load({str(layout)!r})")
+        self.layout = layout
+        self.set_start_stage(0)
+        if hasattr(self, "_support_idx"):  # compiled: refresh the layout's compile-time caches
+            self._set_support_caches()
+        self._limit = self.time_limit_steps
+
+    def _set_support_caches(self) -> None:
+        sup = self.layout.support
+        self._support_idx = np.array([i if t is None else t for i, t in enumerate(sup)])
+        self._on_table = np.array([t is None for t in sup])
+
     def set_start_stage(self, k: int) -> None:
         """Start the following episodes with the first ``k`` stackings already done."""
         if not 0 <= int(k) <= self.layout.num_stages:
@@ -302,9 +323,7 @@ class StackingTask(composer.Task):
             [physics.bind(j).dofadr for j in self.arm.arm_joints + self.arm.finger_joints]
         ).reshape(-1)
         self._finger_qposadr = self._arm_qposadr[-2:]
-        sup = self.layout.support
-        self._support_idx = np.array([i if t is None else t for i, t in enumerate(sup)])
-        self._on_table = np.array([t is None for t in sup])
+        self._set_support_caches()
         self._finger_ctrl = np.array(
             [physics.bind(a).element_id for a in self.arm.finger_actuators]
         )
