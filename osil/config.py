@@ -363,7 +363,9 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: sized for ~2 h of notebook 03 on 2 cores, by measurement (2026-12-13, 1 thread):
+    # small: sized for ~2 h of notebook 03 on 2 cores, which it misses: one uncached run took
+    # ~115 min per training run and its three evaluations, ~3.5-4 h in all (README, "Wall
+    # time"; evaluations ~45%). Measurements behind the sizes (2026-12-13, 1 thread):
     # 69-81 ms per iteration for every conditioning and head on the <= 2-stage tasks before
     # the network speed-ups of session 4 (~1.3x since); BC alone on ten 1-stage layouts
     # reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so the old 3000
