@@ -17,6 +17,7 @@ from osil.stacking.policy import (
     PairSampler,
     build_net,
     collate_demos,
+    collate_obs,
     loss_fn,
     make_batch_fn,
 )
@@ -93,6 +94,27 @@ def test_batched_act_equals_one_at_a_time(head):
     alone = np.concatenate([pol.act([o], [i]) for i, o in enumerate(obs)])
     np.testing.assert_allclose(together, alone, atol=1e-5)
     assert together.shape == (3, 4) and np.all(np.abs(together) <= 1)
+
+
+@pytest.mark.parametrize("head", ["continuous", "discrete"])
+def test_act_reads_only_the_frames_and_blocks_of_its_slots(head):
+    """LearnedPolicy trims the padded embedding to what the acting slots use: the same actions
+    as the pass over the embedding padded to every slot's length and block count."""
+    rng = np.random.default_rng(5)
+    conds = [fake_demo(rng, 2, 12), fake_demo(rng, 5, 40, target=3), fake_demo(rng, 3, 25)]
+    net = net_for({f"t{i}": [d, d] for i, d in enumerate(conds)}, action_head=head)
+    pol = LearnedPolicy(net, conds, copies=4, seed=1)
+    assert pol.num_blocks == 5 and pol._blocks.tolist() == [2, 5, 3] * 4
+    obs = [{"block_rel": d.obs["block_rel"][4], "gripper_state": d.obs["gripper_state"][4]}
+           for d in conds]
+    for idx in ([0], [2, 0], [0, 1, 2]):
+        sub = [obs[i] for i in idx]
+        padded = collate_obs([o["block_rel"] for o in sub], [o["gripper_state"] for o in sub],
+                             pol.num_blocks)
+        full = net.act(pol.embedding, padded, torch.tensor(idx)).numpy()
+        np.testing.assert_allclose(pol.act(sub, idx), np.clip(full, -1, 1), atol=1e-5)
+    with pytest.raises(ValueError, match="observation 0 has 5 blocks but the demonstrations of"):
+        pol.act([obs[1]], [0])
 
 
 def _trainer(net, demos, path=None, seed=0):

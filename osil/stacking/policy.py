@@ -180,7 +180,11 @@ class LearnedPolicy:
         seed: seeds the K downsamplings.
 
     :meth:`act` takes the observations of any subset of the slots and returns their actions
-    from ONE forward pass; the demonstration embeddings are computed once, here.
+    from ONE forward pass; the demonstration embeddings are computed once, here. The embeddings
+    of all slots are padded to the longest demonstration and the most blocks among them; each
+    :meth:`act` reads only the frames and blocks that its slots' demonstrations use (padding
+    carries weight 0, so the actions are those of the padded pass, up to float rounding): an
+    evaluation mixes 2- and 10-block tasks and 1- and 2-stage demonstrations.
     """
 
     def __init__(self, net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int = 10,
@@ -192,6 +196,10 @@ class LearnedPolicy:
         g = torch.Generator().manual_seed(int(seed))
         with torch.no_grad():
             self.embedding = net.embed_demo(demo, generator=g, copies=copies, stage_ends=ends)
+        e = self.embedding
+        # per embedding row: 1 + the last real frame / block (what a slot's pass must keep)
+        self._frames = _extent(e.time_mask)  # (K*B,)
+        self._blocks = _extent(e.block_mask)  # (K*B,)
 
     def __len__(self) -> int:
         return self.embedding.num_demos
@@ -203,11 +211,29 @@ class LearnedPolicy:
         observation i (default: 0..n-1)."""
         if index is None:
             index = range(len(observations))
-        obs = collate_obs([o[BLOCK_KEY] for o in observations],
-                          [o[ROBOT_KEY] for o in observations], self.num_blocks, self.device)
         di = torch.as_tensor(list(index), dtype=torch.long, device=self.device)
-        a = self.net.act(self.embedding, obs, di)  # (n, 4)
+        e = self.embedding
+        rows = (torch.arange(e.copies, device=self.device)[:, None] * len(self)
+                + di[None, :]).reshape(-1)  # (K*n,) the embedding rows these slots read
+        t, nb = int(self._frames[rows].max()), int(self._blocks[rows].max())
+        emb = N.DemoEmbedding(e.h[:, :t, :nb], e.time_mask[:, :t], e.block_mask[:, :nb],
+                              e.copies)  # (K*B, t, nb, D) views: only what these slots use
+        too_many = [i for i, o in enumerate(observations) if len(o[BLOCK_KEY]) > nb]
+        if too_many:
+            i = too_many[0]
+            raise ValueError(f"observation {i} has {len(observations[i][BLOCK_KEY])} blocks but "
+                             f"the demonstrations of these slots have at most {nb}: pass each "
+                             "observation with the slot (index) of its own demonstration")
+        obs = collate_obs([o[BLOCK_KEY] for o in observations],
+                          [o[ROBOT_KEY] for o in observations], nb, self.device)
+        a = self.net.act(emb, obs, di)  # (n, 4)
         return np.clip(a.cpu().numpy().astype(np.float32), -1.0, 1.0)
+
+
+def _extent(mask: torch.Tensor) -> torch.Tensor:
+    """``(R, L)`` bool -> ``(R,)`` 1 + the index of each row's last True (0 for none)."""
+    pos = torch.arange(1, mask.shape[1] + 1, device=mask.device)  # (L,)
+    return (mask * pos).amax(1)  # (R,)
 
 
 def build_net(config: N.StackingNetConfig, demos: Mapping[str, Sequence[StoredDemo]],
