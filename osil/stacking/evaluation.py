@@ -34,6 +34,7 @@ import torch
 from osil.data.hdf5 import Demo as StoredDemo
 from osil.nn import set_torch_threads
 from osil.stacking.dataset import layout_of, run_jobs, seed_for
+from osil.stacking.layouts import Layout
 from osil.stacking.outcomes import Outcome
 from osil.stats import Rate
 from osil.train import Callback
@@ -137,9 +138,7 @@ def _new_env(layout: str, seed: int, start_stage: int):
 
 
 def _num_blocks(ep: dict) -> int:
-    if "blocks" in ep:
-        return int(ep["blocks"])
-    return layout_of(ep["layout"].replace(" ", "_")).num_blocks
+    return int(ep["blocks"]) if "blocks" in ep else Layout.parse(ep["layout"]).num_blocks
 
 
 def run_lockstep(
@@ -240,8 +239,9 @@ def run_lockstep(
                 "labels": np.asarray(labels, np.float32).reshape(-1, 4),
             }
         rows[st["e"]] = row
-        if left[_num_blocks(ep)]:
-            free_envs.setdefault(_num_blocks(ep), []).append(env)
+        n = _num_blocks(ep)
+        if left[n]:
+            free_envs.setdefault(n, []).append(env)
         else:
             _close(env)
 
