@@ -274,7 +274,9 @@ class StackingConfig:
     ``dagger_discrete`` (``bc`` / ``dagger`` with the l2 / the cross-entropy head whatever
     ``action_head`` says: the measurement behind the default head), ``snapshot_bc`` /
     ``final_state_bc`` (the BC pre-training of ``snapshot`` / ``final_state`` evaluated on its
-    own; no extra training)."""
+    own; no extra training). A pinned method of the default head listed beside ``bc`` /
+    ``dagger`` is swapped for the other head's (``experiment.resolve_methods``), so the default
+    list compares the two heads whichever ``action_head`` is set."""
     max_stages: int | None = None
     """Train and evaluate only on the data's tasks with at most this many stages (None: all).
     The ``small`` preset uses 2 so that its budget is spent on the stage counts it can learn."""

@@ -543,6 +543,29 @@ def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_onc
     assert list(zip(t2["algorithm"], t2["head"])) == [("BC", "l2")]
 
 
+def test_resolve_methods_keeps_the_head_comparison_whichever_head_is_the_default():
+    import dataclasses
+
+    from osil.config import load_config
+
+    cfg = load_config("stacking", "small")
+    assert cfg.action_head == "discrete"
+    assert X.resolve_methods(cfg, cfg.methods) == list(cfg.methods)  # nothing to swap
+    l2 = dataclasses.replace(cfg, action_head="continuous")
+    got = X.resolve_methods(l2, cfg.methods)
+    # bc / dagger are the l2 policies now: the comparison takes the CE ones
+    assert "bc_continuous" not in got and "dagger_continuous" not in got
+    assert "bc_discrete" in got and "dagger_discrete" in got
+    assert len(got) == len(cfg.methods)
+    paths = {X.checkpoint_path(l2, m, X.rounds_of(l2, m)) for m in got}
+    assert len(paths) == len(got)  # every listed method is a policy of its own
+    # a pinned method without its partner is kept; duplicates go; unknown names are refused
+    assert X.resolve_methods(l2, ["bc_continuous", "dagger", "dagger"]) == [
+        "bc_continuous", "dagger"]
+    with pytest.raises(ValueError, match="unknown method"):
+        X.resolve_methods(cfg, ["bc", "daggre"])
+
+
 def test_an_environment_serves_every_layout_of_its_block_count_with_the_same_episodes(
         monkeypatch):
     """Lockstep slots reuse a finished environment for the next episode with as many blocks

@@ -326,6 +326,34 @@ def by_round(cfg: StackingConfig, evals: pd.DataFrame, data: StackingData,
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
 
+_OTHER_HEAD = {"discrete": "continuous", "continuous": "discrete"}
+
+
+def resolve_methods(cfg: StackingConfig, methods: Sequence[str], verbose: bool = False
+                    ) -> list[str]:
+    """``methods`` checked, with each head-pinned method (``bc_continuous``, ``dagger_discrete``,
+    ...) whose head is ``cfg.action_head`` while its unpinned partner (``bc`` / ``dagger``) is
+    listed too swapped for the other head's: the two would be one policy evaluated twice, and a
+    list meant as a head comparison (the default) stays one whichever ``action_head`` is set.
+    Duplicates are dropped; the order is kept."""
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        raise ValueError(f"unknown method(s) {unknown}: choose from {list(METHODS)}")
+    out: list[str] = []
+    for m in methods:
+        head = METHODS[m].get("action_head")
+        partner = "dagger" if METHODS[m]["dagger"] else "bc"
+        if head == cfg.action_head and partner in methods:
+            swapped = f"{partner}_{_OTHER_HEAD[head]}"
+            if verbose:
+                print(f"{m} is {partner} (action_head = {cfg.action_head!r}): comparing with "
+                      f"{swapped} instead", flush=True)
+            m = swapped
+        if m not in out:
+            out.append(m)
+    return out
+
+
 def _cost(cfg: StackingConfig, method: str) -> float:
     """Rough relative cost of training + evaluating ``method`` (for balancing processes)."""
     # measured ms per iteration at small (1 thread): full 75, snapshot 70, final_state 69
@@ -379,10 +407,7 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
     """
     import multiprocessing as mp
 
-    methods = list(methods or cfg.methods)
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"unknown method(s) {unknown}: choose from {list(METHODS)}")
+    methods = resolve_methods(cfg, methods or cfg.methods, progress)
     data = load_data(cfg, progress)
     if cfg.train_workers > 1:
         groups = training_groups(cfg, methods, cfg.train_workers)
