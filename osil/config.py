@@ -383,8 +383,12 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # Weight averaging (ema_decay 0.999) because single end-of-round checkpoints swing by tens
     # of points: l2 BC from 15k to 30k iterations, stage-wise stage 2 (n = 40) every 2.5k,
     # average against last iterate: 30/20, 50/42.5, 55/57.5, 80/42.5, 67.5/57.5, 67.5/60.
+    # Three DAgger rounds, not two: with the CE head and the average, the full-demonstration
+    # DAGGER after rounds 1 / 2 / 3 (train 1 stage n = 200 / train 2 stages n = 400 / test 2
+    # stages n = 120): 96.5 / 49.2 / 53.3%, 99.5 / 75.5 / 86.7%, 100 / 91.8 / 95.0%; the third
+    # round (rollouts ~1 min, 5k iterations, evaluation ~5 min) is what meets the 80% aim.
     small = StackingConfig(
-        max_stages=2, bc_iterations=15_000, dagger_rounds=2, dagger_iterations=5_000,
+        max_stages=2, bc_iterations=15_000, dagger_rounds=3, dagger_iterations=5_000,
         stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2, dropout_p=0.8,
         ema_decay=0.999,
     )
