@@ -290,10 +290,12 @@ class StackingConfig:
     """``discrete`` (cross-entropy over ``bins`` per dimension; ensembles average distributions;
     the greedy action is the most likely bin) or ``continuous`` (l2 on the noise-free action;
     ensembles average means). Default by measurement at ``small`` (full demonstration, 15k BC
-    iterations, no weight averaging; train 1 stage n = 200 / train 2 stages n = 400 / test 2
-    stages n = 120): BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2; DAGGER
-    after 2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%. (l2 caught up only with twice
-    the BC budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
+    iterations; train 1 stage n = 200 / train 2 stages n = 400 / test 2 stages n = 120): without
+    weight averaging, BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2, DAGGER
+    after 2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%; with ``ema_decay = 0.999``
+    (the committed figures), BC 66.5 / 2.5 / 3.3% against 70.0 / 4.5 / 0.0%, DAGGER after 3
+    rounds 100 / 91.8 / 95.0% against 99.0 / 46.0 / 37.5%. (l2 caught up only with twice the BC
+    budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
     bins: tuple[int, ...] = (11, 11, 11, 2)
     """Bins per action dimension of the discrete head."""
     dropout_p: float = 0.95
@@ -365,9 +367,9 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: sized for ~2 h of notebook 03 on 2 cores, which it misses: one uncached run took
-    # ~115 min per training run and its three evaluations, ~3.5-4 h in all (README, "Wall
-    # time"; evaluations ~45%). Measurements behind the sizes (2026-12-13, 1 thread):
+    # small: sized for ~2 h of notebook 03 on 2 cores, which it misses: ~2.5-3 h estimated
+    # from the parts of the committed run (README, "Wall time": ~180 min as measured, under
+    # load, for the process with bc / dagger / snapshot). Measurements behind the sizes (2026-12-13, 1 thread):
     # 69-81 ms per iteration for every conditioning and head on the <= 2-stage tasks before
     # the network speed-ups of session 4 (~1.3x since); BC alone on ten 1-stage layouts
     # reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so the old 3000
