@@ -375,8 +375,8 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so the old 3000
     # iterations could not learn. Two processes train side by side (each with two of the
     # four training runs: full l2, full CE, Snapshot, Final state), each run ~45-60 min
-    # incl. its evaluations (20 episodes per task: >= 100 per stage count and split; ~5-12
-    # min per policy on one worker). Two DAgger rounds of 5k iterations (~10 min each with
+    # incl. its evaluations (20 episodes per task: >= 100 per stage count and split; 2-19
+    # min per policy on one worker, the longest for policies that fail: README, "Wall time"). Two DAgger rounds of 5k iterations (~10 min each with
     # their rollouts): the full-demonstration policy with the CE head went from 35.2% (BC) to
     # 92.0% on two-stage training tasks after round 2 (stage-wise 57% / 45% after round 1,
     # 100% / 90% after round 2). Temporal dropout 0.8, not the paper's 0.95 (see dropout_p):
@@ -388,7 +388,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # Three DAgger rounds, not two: with the CE head and the average, the full-demonstration
     # DAGGER after rounds 1 / 2 / 3 (train 1 stage n = 200 / train 2 stages n = 400 / test 2
     # stages n = 120): 96.5 / 49.2 / 53.3%, 99.5 / 75.5 / 86.7%, 100 / 91.8 / 95.0%; the third
-    # round (rollouts ~1 min, 5k iterations, evaluation ~5 min) is what meets the 80% aim.
+    # round (rollouts 1-2 min, 5k iterations, evaluation ~5 min) is what meets the 80% aim.
     small = StackingConfig(
         max_stages=2, bc_iterations=15_000, dagger_rounds=3, dagger_iterations=5_000,
         stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2, dropout_p=0.8,
