@@ -369,19 +369,17 @@ class StackingConfig:
 def _stacking_presets() -> dict[str, StackingConfig]:
     # small: sized for ~2 h of notebook 03 on 2 cores, which it misses: ~2.5-3 h estimated
     # from the parts of the committed run (README, "Wall time": ~180 min as measured, under
-    # load, for the process with bc / dagger / snapshot). Measurements behind the sizes (2026-12-13, 1 thread):
-    # 69-81 ms per iteration for every conditioning and head on the <= 2-stage tasks before
-    # the network speed-ups of session 4 (~1.3x since); BC alone on ten 1-stage layouts
-    # reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so the old 3000
-    # iterations could not learn. Two processes train side by side (each with two of the
-    # four training runs: full l2, full CE, Snapshot, Final state), each run ~45-60 min
-    # incl. its evaluations (20 episodes per task: >= 100 per stage count and split; 2-19
-    # min per policy on one worker, the longest for policies that fail: README, "Wall time"). Two DAgger rounds of 5k iterations (~10 min each with
-    # their rollouts): the full-demonstration policy with the CE head went from 35.2% (BC) to
-    # 92.0% on two-stage training tasks after round 2 (stage-wise 57% / 45% after round 1,
-    # 100% / 90% after round 2). Temporal dropout 0.8, not the paper's 0.95 (see dropout_p):
-    # BC on the full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40
-    # stage-2 episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
+    # load, for the process with bc / dagger / snapshot). Measurements behind the sizes
+    # (2026-12-13, 1 thread): 69-81 ms per iteration for every conditioning and head on the
+    # <= 2-stage tasks before the network speed-ups of session 4 (~1.3x since); BC alone on
+    # ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so
+    # the old 3000 iterations could not learn. Two processes train side by side (each with two
+    # of the four training runs: full l2, full CE, Snapshot, Final state); evaluations use 20
+    # episodes per task (>= 100 per stage count and split; 2-19 min per policy on one worker,
+    # the longest for policies that fail). DAgger rounds of 5k iterations (5-16 min each with
+    # their rollouts). Temporal dropout 0.8, not the paper's 0.95 (see dropout_p): BC on the
+    # full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40 stage-2
+    # episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
     # Weight averaging (ema_decay 0.999) because single end-of-round checkpoints swing by tens
     # of points: l2 BC from 15k to 30k iterations, stage-wise stage 2 (n = 40) every 2.5k,
     # average against last iterate: 30/20, 50/42.5, 55/57.5, 80/42.5, 67.5/57.5, 67.5/60.
