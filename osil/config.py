@@ -341,6 +341,11 @@ class StackingConfig:
     eval_episodes_per_task: int = 10
     """Evaluation episodes per task, each conditioned on a different held-out demonstration
     (cycled when the task has fewer; the paper: 100)."""
+    round_eval_episodes_per_task: int | None = None
+    """Episodes per task of the evaluations of the DAgger rounds before the last (the "success
+    by round" table, ``eval_dagger_rounds``); None: ``eval_episodes_per_task``. Fewer make the
+    table cheaper (its rows carry their episode counts and intervals); the final policies always
+    get ``eval_episodes_per_task``."""
     eval_workers: int = 2
     """Worker processes for evaluation and DAgger rollouts."""
     train_workers: int = 1
@@ -387,16 +392,22 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # DAGGER after rounds 1 / 2 / 3 (train 1 stage n = 200 / train 2 stages n = 400 / test 2
     # stages n = 120): 96.5 / 49.2 / 53.3%, 99.5 / 75.5 / 86.7%, 100 / 91.8 / 95.0%; the third
     # round (rollouts 1-2 min, 5k iterations, evaluation ~5 min) is what meets the 80% aim.
+    # Toward the ~2 h (measured 2026-12-13 on a quiet machine, one worker, the committed
+    # policies): a stage-wise evaluation point costs 43-47 s (100 episodes), so every 25 epochs
+    # spent ~18 min per process (24 points); every 50 halves it. An evaluation of 720 episodes
+    # costs ~4-6.5 min, so the rounds before the last (4 per process, "success by round") are
+    # evaluated on 5 episodes per task (~1-1.5 min each) and the final policies on 20.
     small = StackingConfig(
         max_stages=2, bc_iterations=15_000, dagger_rounds=3, dagger_iterations=5_000,
-        stagewise_every_epochs=25, eval_episodes_per_task=20, train_workers=2, dropout_p=0.8,
-        ema_decay=0.999,
+        stagewise_every_epochs=50, eval_episodes_per_task=20, round_eval_episodes_per_task=5,
+        train_workers=2, dropout_p=0.8, ema_decay=0.999,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
         bc_iterations=40, dagger_rounds=1, dagger_episodes_per_task=2, dagger_iterations=20,
         iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
-        eval_episodes_per_task=2, eval_workers=1, batch_envs=8, max_stages=None,
+        eval_episodes_per_task=2, round_eval_episodes_per_task=None, eval_workers=1,
+        batch_envs=8, max_stages=None,
         train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
     )
     paper = dataclasses.replace(

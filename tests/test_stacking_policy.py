@@ -496,6 +496,7 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     assert X.bc_partner("snapshot") == "snapshot_bc"
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
                               dagger_rounds=2, stagewise_every_epochs=0,
+                              round_eval_episodes_per_task=1,
                               methods=("final_state_bc", "final_state"))
     res = X.run(cfg, progress=False)
     r = res.rounds
@@ -510,9 +511,13 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
         ev[ev["method"] == "final_state"][cols].reset_index(drop=True))
     one = X.load_policy(cfg, "final_state", X.checkpoint_path(cfg, "final_state", 1), round_=1)
     again = X.evaluate_method(cfg, "final_state", one, X.load_data(cfg, progress=False),
-                              progress=False)
+                              progress=False, episodes=1)
     pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
                                   again[cols].reset_index(drop=True))
+    # the rounds between get round_eval_episodes_per_task episodes per task, the last round
+    # eval_episodes_per_task
+    per_task = r.groupby(["round", "task"]).size().groupby("round").max()
+    assert per_task[1] == 1 and per_task[2] == cfg.eval_episodes_per_task == 2
 
 
 def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_once():

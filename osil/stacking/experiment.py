@@ -258,14 +258,17 @@ def _cached(path: Path, fn):
 
 
 def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
-                    data: StackingData, progress: bool = True) -> pd.DataFrame:
-    """Greedy policy (``ensemble`` copies), ``eval_episodes_per_task`` episodes per task of the
-    held-out demonstrations (training and test layouts), one row per episode."""
+                    data: StackingData, progress: bool = True, episodes: int | None = None
+                    ) -> pd.DataFrame:
+    """Greedy policy (``ensemble`` copies), ``episodes`` (default ``eval_episodes_per_task``)
+    episodes per task of the held-out demonstrations (training and test layouts), one row per
+    episode."""
+    episodes = episodes or cfg.eval_episodes_per_task
     spec = EV.NetSpec.from_net(net, cfg.ensemble, seed_for(cfg.seed, method, "ensemble"))
-    key = config_hash({"method": method, "episodes": cfg.eval_episodes_per_task,
+    key = config_hash({"method": method, "episodes": episodes,
                        "state": float(sum(v.double().sum() for v in spec.state.values()))})
     return _cached(run_dir(cfg) / f"eval_{method}_{key}.pkl", lambda: EV.evaluate(
-        spec, data.heldout, cfg.eval_episodes_per_task, seed_for(cfg.seed, "evaluation"),
+        spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
         progress=progress).assign(method=method))
 
@@ -300,10 +303,12 @@ def bc_partner(method: str) -> str | None:
 
 def evaluate_earlier_rounds(cfg: StackingConfig, method: str, data: StackingData,
                             progress: bool = True) -> pd.DataFrame:
-    """Evaluations (as :func:`evaluate_method`) of ``method``'s policy after each DAgger round
-    before its last (1 .. dagger_rounds - 1), column ``round``; empty for BC methods."""
+    """Evaluations (as :func:`evaluate_method`, ``round_eval_episodes_per_task`` episodes per
+    task) of ``method``'s policy after each DAgger round before its last
+    (1 .. dagger_rounds - 1), column ``round``; empty for BC methods."""
+    n = cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task
     out = [evaluate_method(cfg, method, load_policy(cfg, method, round_=r), data,
-                           progress).assign(round=r)
+                           progress, episodes=n).assign(round=r)
            for r in range(1, rounds_of(cfg, method))]
     return pd.concat(out, ignore_index=True) if out else pd.DataFrame()
 

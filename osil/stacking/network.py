@@ -332,7 +332,7 @@ def _shared_query_attention(
     q ``(..., D)``, context ``(..., N, D)``, memory ``(..., N, M)``, mask ``(..., N)`` (all
     broadcastable) -> output ``(..., H, M)``, weights ``(..., H, N)``.
     """
-    hidden = torch.tanh(q.unsqueeze(-2) + context)  # (..., N, D)
+    hidden = (q.unsqueeze(-2) + context).tanh_()  # (..., N, D) in place: same values
     logits = (hidden @ attn.v.t()).transpose(-1, -2)  # (..., H, N)
     if mask is not None:
         logits = logits.masked_fill(~mask.unsqueeze(-2), _NEG)
@@ -489,7 +489,7 @@ class ContextNetwork(nn.Module):
         B, T, N, D = hd.shape
         v = self.temporal_attn[step].v  # (H, D)
         if not self.separate:  # one shared query: tanh once, all heads in one matmul
-            hidden = torch.tanh(q[:, None, :, 0] + hd).reshape(B, T * N, D)  # (B, T*N, D)
+            hidden = (q[:, None, :, 0] + hd).tanh_().reshape(B, T * N, D)  # (B, T*N, D)
             logits = (hidden @ v.t()).transpose(1, 2)  # (B, H, T*N)
             logits = logits.masked_fill(~elem_mask[:, None, :], _NEG)
             a = torch.softmax(logits, -1).view(B, self.H, T, N)  # (B, H, T, N)
