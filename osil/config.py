@@ -294,8 +294,9 @@ class StackingConfig:
     weight averaging, BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2, DAGGER
     after 2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%; with ``ema_decay = 0.999``
     (the committed figures), BC 66.5 / 2.5 / 3.3% against 70.0 / 4.5 / 0.0%, DAGGER after 3
-    rounds 100 / 91.8 / 95.0% against 99.0 / 46.0 / 37.5%. (l2 caught up only with twice the BC
-    budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
+    rounds 100 / 91.8 / 95.0% against 98.5 / 32.2 / 15.8% (99.0 / 46.0 / 37.5% in an earlier
+    run whose rollouts batched differently: the l2 DAGGER's spread). (l2 caught up only with
+    twice the BC budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
     bins: tuple[int, ...] = (11, 11, 11, 2)
     """Bins per action dimension of the discrete head."""
     dropout_p: float = 0.95
@@ -372,11 +373,11 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: sized for ~2 h of notebook 03 on 2 cores, which it misses: ~2.5-3 h estimated
-    # from the parts of the committed run (README, "Wall time": ~180 min as measured, under
-    # load, for the process with bc / dagger / snapshot). Measurements behind the sizes
-    # (2026-12-13, 1 thread): 69-81 ms per iteration for every conditioning and head on the
-    # <= 2-stage tasks before the network speed-ups of session 4 (~1.3x since); BC alone on
+    # small: sized for ~2 h of notebook 03 on 2 cores: measured 1 h 59.6 min uncached for the
+    # committed figures (README, "Wall time"; datasets cached by notebook 01). Measurements
+    # behind the sizes (2026-12-13, 1 thread): 69-81 ms per iteration for every conditioning
+    # and head on the <= 2-stage tasks before the network speed-ups of session 4 (~1.3x
+    # since); BC alone on
     # ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so
     # the old 3000 iterations could not learn. Two processes train side by side (each with two
     # of the four training runs: full l2, full CE, Snapshot, Final state); evaluations use 20
