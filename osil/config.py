@@ -411,12 +411,17 @@ def _stacking_presets() -> dict[str, StackingConfig]:
         batch_envs=8, max_stages=None,
         train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
     )
+    # paper: from the dataclass defaults (the paper's choices: temporal dropout 0.95, the last
+    # iterate, all stages), not from small, so that small's budget choices (p = 0.8, weight
+    # averaging, <= 2 stages) do not leak in. The rounds before the last are evaluated on 5
+    # episodes per task (915 per round and method) rather than 100 (18 300): the paper reports
+    # no by-round table, and at 100 those evaluations would cost 16 x the final ones' episodes.
     paper = dataclasses.replace(
-        small, data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64, bc_iterations=100_000,
-        dropout_p=0.95,
-        dagger_rounds=5, dagger_episodes_per_task=20, dagger_iterations=20_000,
-        iterations_per_epoch=500, stagewise_every_epochs=4, stagewise_episodes=10,
-        eval_episodes_per_task=100, eval_workers=16, max_stages=None, train_workers=4,
+        StackingConfig(), data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64,
+        bc_iterations=100_000, dagger_rounds=5, dagger_episodes_per_task=20,
+        dagger_iterations=20_000, iterations_per_epoch=500, stagewise_every_epochs=4,
+        stagewise_episodes=10, eval_episodes_per_task=100, round_eval_episodes_per_task=5,
+        eval_workers=16, train_workers=4,
     )
     return {"ci": ci, "small": small, "paper": paper}
 

@@ -29,6 +29,17 @@ def test_bad_scale_field_and_landmarks():
         load_config("juggling", "ci")
 
 
+def test_paper_stacking_preset_takes_none_of_smalls_budget_choices():
+    """`paper` keeps the paper's recipe (the dataclass defaults) where `small` trades it for
+    budget: temporal dropout 0.95, the last iterate (no weight averaging), every stage."""
+    from osil.config import StackingConfig
+
+    paper, small, default = (load_config("stacking", "paper"), load_config("stacking", "small"),
+                             StackingConfig())
+    for name in ("dropout_p", "ema_decay", "max_stages"):
+        assert getattr(paper, name) == getattr(default, name) != getattr(small, name), name
+
+
 def test_env_switch_shrinks_a_run(monkeypatch):
     monkeypatch.setenv("OSIL_SCALE", "ci")
     assert load_config("particle", "paper") == load_config("particle", "ci")
