@@ -383,6 +383,36 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
     for m in cfg.methods:
         np.testing.assert_allclose(results[1].trained[m].history["loss"],
                                    results[2].trained[m].history["loss"], rtol=1e-6)
+    _check_workload(cfg, results[1])
+
+
+def _check_workload(cfg, res):
+    """``X.workload`` counts what ``X.run`` did: episodes per evaluation (within their step
+    bound), iterations, rollouts and stage-wise episodes per training run."""
+    w = X.workload(cfg).set_index(["phase", "item", "unit"])
+    ev = res.evaluations
+    for m, g in ev.groupby("method"):
+        assert len(g) == w.loc[("evaluation", m, "episodes"), "count"], m
+        assert g["steps"].sum() <= w.loc[("evaluation", m, "episodes"), "max_steps"], m
+    assert set(ev["method"]) == set(w.loc["evaluation"].index.get_level_values("item"))
+    for m, tr in res.trained.items():
+        stem = X._stem(cfg, m)
+        if X.rounds_of(cfg, m) < max(X.rounds_of(cfg, o) for o in res.trained
+                                     if X._stem(cfg, o) == stem):
+            continue  # the BC method of a shared run: its history stops at round 0
+        h = tr.history
+        assert h["iteration"].max() == w.loc[("training", stem, "iterations"), "count"], m
+        assert sum(len(d) for d in tr.dagger_rows) == w.loc[
+            ("dagger rollouts", stem, "episodes"), "count"], m
+        cols = [c for c in h.columns if c.startswith("stage") and c.endswith("_episodes")]
+        assert h[cols].fillna(0).to_numpy().sum() == w.loc[
+            ("stage-wise", stem, "one-stage episodes"), "count"], m
+    if res.rounds is not None and len(res.rounds):
+        for m, g in res.rounds.groupby("method"):
+            last = X.rounds_of(cfg, m)
+            between = g[(g["round"] > 0) & (g["round"] < last)]
+            n = w.loc[("earlier rounds", m, "episodes"), "count"] if last > 1 else 0
+            assert len(between) == n, m
 
 
 def test_tables_beside_the_paper_carry_intervals_and_counts():
@@ -518,6 +548,7 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     # eval_episodes_per_task
     per_task = r.groupby(["round", "task"]).size().groupby("round").max()
     assert per_task[1] == 1 and per_task[2] == cfg.eval_episodes_per_task == 2
+    _check_workload(cfg, res)
 
 
 def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_once():

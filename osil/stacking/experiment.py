@@ -449,6 +449,75 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
     return Results(evals, trained, rounds)
 
 
+# ------------------------------------------------------------------------------ workload
+
+def _stagewise_points(cfg: StackingConfig, iterations: int) -> int:
+    """Stage-wise evaluation points in one ``Trainer.fit(iterations)`` (a history row at every
+    epoch end and at the last iteration; a point where the row's epoch is a multiple)."""
+    if not cfg.stagewise_every_epochs:
+        return 0
+    ipe, every = cfg.iterations_per_epoch, max(1, cfg.stagewise_every_epochs)
+    ends = list(range(ipe, iterations + 1, ipe))
+    if not ends or ends[-1] != iterations:
+        ends.append(iterations)
+    return sum((it // ipe) % every == 0 for it in ends)
+
+
+def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.DataFrame:
+    """What :func:`run` does for ``cfg`` from nothing cached, counted from the config and the
+    task set without loading data: one row per (phase, item) with ``count`` and ``unit``, and
+    for episodes ``max_steps``, the control steps at the time limits (an episode ends earlier on
+    success or, for full episodes, on a final failure).
+
+    Phases: ``training`` (per training run ``<conditioning>_<head>``: iterations and
+    observation-action samples, BC and every DAgger round), ``dagger rollouts`` (full episodes
+    rolled out and labelled), ``stage-wise`` (one-stage episodes of the Figure 7 points),
+    ``evaluation`` (full episodes per method, and ``demo``), ``earlier rounds`` (full episodes
+    of the by-round evaluations).
+    """
+    from osil.stacking.task import STEPS_PER_STAGE
+
+    methods = resolve_methods(cfg, methods or cfg.methods)
+    dcfg = load_config("stacking_data", cfg.data_scale)
+    lays = layouts_for(dcfg)
+    keep = lambda lay: cfg.max_stages is None or len(lay.stages) <= cfg.max_stages  # noqa: E731
+    train = [lay for lay in lays["train"] if keep(lay)]
+    heldout = train + [lay for lay in lays["test"] if keep(lay)]
+    train_stages = sum(len(lay.stages) for lay in train)  # (task, stage start) pairs
+    heldout_stages = sum(len(lay.stages) for lay in heldout)
+
+    def full(n_per_task: int, tasks_stages: int, n_tasks: int) -> tuple:
+        return n_per_task * n_tasks, "episodes", n_per_task * tasks_stages * STEPS_PER_STAGE
+
+    rows = [("evaluation", "demo",
+             *full(cfg.eval_episodes_per_task, heldout_stages, len(heldout)))]
+    runs: dict[str, int] = {}
+    for m in methods:  # a run's rounds: the most of the methods that share it
+        runs[_stem(cfg, m)] = max(runs.get(_stem(cfg, m), 0), rounds_of(cfg, m))
+    for stem, rounds in runs.items():
+        its = [cfg.bc_iterations] + [cfg.dagger_iterations] * rounds  # per round
+        total = sum(its)
+        one_stage = sum(_stagewise_points(cfg, n) for n in its) * train_stages \
+            * cfg.stagewise_episodes
+        rows += [("training", stem, total, "iterations", None),
+                 ("training", stem, total * cfg.batch_tasks * cfg.pairs_per_demo, "samples",
+                  None),
+                 ("dagger rollouts", stem,
+                  *full(rounds * cfg.dagger_episodes_per_task, train_stages, len(train))),
+                 ("stage-wise", stem, one_stage, "one-stage episodes",
+                  one_stage * STEPS_PER_STAGE)]
+    n_round = cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task
+    for m in methods:
+        rows.append(("evaluation", m,
+                     *full(cfg.eval_episodes_per_task, heldout_stages, len(heldout))))
+        if cfg.eval_dagger_rounds and rounds_of(cfg, m) > 1:
+            rows.append(("earlier rounds", m,
+                         *full((rounds_of(cfg, m) - 1) * n_round, heldout_stages, len(heldout))))
+    out = pd.DataFrame(rows, columns=["phase", "item", "count", "unit", "max_steps"])
+    out["max_steps"] = out["max_steps"].astype("Int64")
+    return out
+
+
 # ------------------------------------------------------------------------------ tables
 
 def success_by_stages(evals: pd.DataFrame, split: str) -> pd.DataFrame:
@@ -522,7 +591,7 @@ __all__ = [
     "breakdown_beside_paper", "by_round", "checkpoint_path", "evaluate_demo",
     "evaluate_earlier_rounds", "evaluate_method", "head_comparison",
     "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
-    "success_by_stages", "train_method", "training_groups",
+    "success_by_stages", "train_method", "training_groups", "workload",
 ]
 
 
