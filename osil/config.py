@@ -416,11 +416,16 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # averaging, <= 2 stages) do not leak in. The rounds before the last are evaluated on 5
     # episodes per task (915 per round and method) rather than 100 (18 300): the paper reports
     # no by-round table, and at 100 those evaluations would cost 16 x the final ones' episodes.
+    # Stage-wise points every 5 000 iterations with 4 episodes per (task, stage): 40 points per
+    # training run of 2 300 one-stage episodes each (560 on stage 1). Every 2 000 with 10, as
+    # before, priced by benchmarks/stacking_workload.py (2026-12-13, one core, episodes at their
+    # time limit): 361 CPU-h of stage-wise episodes against 218 CPU-h of training on CPU and
+    # 105 of final evaluations, 144 CPU-h in the full-demonstration run alone.
     paper = dataclasses.replace(
         StackingConfig(), data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64,
         bc_iterations=100_000, dagger_rounds=5, dagger_episodes_per_task=20,
-        dagger_iterations=20_000, iterations_per_epoch=500, stagewise_every_epochs=4,
-        stagewise_episodes=10, eval_episodes_per_task=100, round_eval_episodes_per_task=5,
+        dagger_iterations=20_000, iterations_per_epoch=500, stagewise_every_epochs=10,
+        stagewise_episodes=4, eval_episodes_per_task=100, round_eval_episodes_per_task=5,
         eval_workers=16, train_workers=4,
     )
     return {"ci": ci, "small": small, "paper": paper}
