@@ -13,6 +13,8 @@ from osil.stacking import evaluation as EV
 from osil.stacking import experiment as X
 from osil.stacking.network import StackingNetConfig
 from osil.stacking.policy import (
+    DEMO_EXTRAS,
+    DEMO_OBS_KEYS,
     LearnedPolicy,
     PairSampler,
     build_net,
@@ -20,6 +22,7 @@ from osil.stacking.policy import (
     collate_obs,
     loss_fn,
     make_batch_fn,
+    policy_view,
 )
 from osil.train import CheckpointError, Trainer
 
@@ -175,6 +178,27 @@ def layout_demo(layout="ab c", seed=0):
 @pytest.fixture(scope="module")
 def real_demos():
     return {"ab_c": [layout_demo("ab c", 0), layout_demo("ab c", 1)]}
+
+
+def test_the_policy_view_of_demonstrations_trains_and_acts_the_same(real_demos):
+    """Holding only what the policy reads (as ``X.load_data`` does) changes no batch and no
+    action."""
+    view = policy_view(real_demos)
+    for d in view["ab_c"]:
+        assert tuple(d.obs) == DEMO_OBS_KEYS and tuple(d.extras) == DEMO_EXTRAS
+    assert len(real_demos["ab_c"][0].obs) > len(DEMO_OBS_KEYS)  # the full record has more
+    a, b = (make_batch_fn(PairSampler(ds, 2, 4, extra=ds))(np.random.default_rng(3))
+            for ds in (real_demos, view))
+    for x, y in ((a.demo.blocks, b.demo.blocks), (a.demo.robot, b.demo.robot),
+                 (a.demo.mask, b.demo.mask), (a.stage_ends, b.stage_ends),
+                 (a.obs.blocks, b.obs.blocks), (a.obs.robot, b.obs.robot),
+                 (a.demo_index, b.demo_index), (a.target, b.target)):
+        torch.testing.assert_close(x, y, rtol=0, atol=0)
+    assert a.seed == b.seed
+    net = net_for(real_demos)
+    obs = [{k: d.obs[k][3] for k in DEMO_OBS_KEYS} for d in real_demos["ab_c"]]
+    np.testing.assert_array_equal(LearnedPolicy(net, real_demos["ab_c"], copies=2).act(obs),
+                                  LearnedPolicy(net, view["ab_c"], copies=2).act(obs))
 
 
 def test_harness_scripted_succeeds_and_do_nothing_times_out(real_demos):
@@ -349,7 +373,7 @@ def test_max_stages_keeps_only_the_short_tasks(monkeypatch):
     lays = layouts_for(load_config("stacking_data", cfg.data_scale))
     stages = {task_name(lay): len(lay.stages) for split in lays.values() for lay in split}
     assert set(stages.values()) == {1, 2}
-    fake = lambda dcfg, split, progress=True: dict.fromkeys(stages, [])  # noqa: E731
+    fake = lambda dcfg, split, progress=True, **keys: dict.fromkeys(stages, [])  # noqa: E731
     monkeypatch.setattr(X, "load_dataset", fake)
     assert set(X.load_data(cfg).heldout) == set(stages)
     short = X.load_data(dataclasses.replace(cfg, max_stages=1))
@@ -384,6 +408,10 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
         np.testing.assert_allclose(results[1].trained[m].history["loss"],
                                    results[2].trained[m].history["loss"], rtol=1e-6)
     _check_workload(cfg, results[1])
+    data = X.load_data(cfg, progress=False)  # holds only what the policies read
+    for part in (data.train, data.heldout):
+        d = next(iter(part.values()))[0]
+        assert tuple(d.obs) == DEMO_OBS_KEYS and tuple(d.extras) == DEMO_EXTRAS
 
 
 def _check_workload(cfg, res):

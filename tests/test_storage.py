@@ -34,6 +34,23 @@ def test_round_trip(tmp_path, rng):
         assert "obs/x" in h["data/t0/demo_2"] and h["data/t0/demo_2/actions"].shape == (6, 2)
 
 
+def test_loading_only_some_observations_and_extras(tmp_path, rng):
+    demos = {"t0": [_demo(rng, k=i) for i in range(2)]}
+    path = write_demos(tmp_path / "d.h5", demos, family="toy", env_kwargs={}, config={},
+                       config_hash="abc")
+    f = DemoFile(path)
+    part = f.load_all(obs_keys=["y"], extras=[])
+    for a, b in zip(demos["t0"], part["t0"]):
+        assert list(b.obs) == ["y"] and b.extras == {}
+        np.testing.assert_array_equal(a.obs["y"], b.obs["y"])
+        np.testing.assert_array_equal(a.actions, b.actions)
+    assert list(f.load("t0", 1, extras=["stage_ends"]).obs) == ["x", "y"]
+    with pytest.raises(KeyError, match=r"no obs \['z'\].*it has \['x', 'y'\]"):
+        f.load_all(obs_keys=["x", "z"])
+    with pytest.raises(KeyError, match=r"no extras \['actions_clean'\]"):
+        f.load("t0", 0, extras=["actions_clean"])
+
+
 def test_other_schema_version_is_refused(tmp_path, rng):
     path = write_demos(tmp_path / "d.h5", {"t": [_demo(rng)]}, family="toy", env_kwargs={})
     with h5py.File(path, "a") as h:

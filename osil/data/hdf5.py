@@ -26,7 +26,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -194,21 +194,36 @@ class DemoFile:
     def __len__(self) -> int:
         return sum(self._counts.values())
 
-    @staticmethod
-    def _load_group(g) -> Demo:
-        obs = {key: g["obs"][key][()] for key in g["obs"]}
-        extras = {key: g[key][()] for key in g if key not in ("obs", "actions")}
-        return Demo(obs=obs, actions=g["actions"][()], extras=extras, attrs=_read_attrs(g))
+    def _load_group(self, g, obs_keys: Sequence[str] | None = None,
+                    extras: Sequence[str] | None = None) -> Demo:
+        have_obs = list(g["obs"])
+        have_extras = [key for key in g if key not in ("obs", "actions")]
+        for want, have, what in ((obs_keys, have_obs, "obs"), (extras, have_extras, "extras")):
+            missing = [key for key in (want or ()) if key not in have]
+            if missing:
+                raise KeyError(
+                    f"{self.path}:{g.name} has no {what} {missing} (it has {have}): ask for "
+                    f"those it has, or None for all of them"
+                )
+        obs = {key: g["obs"][key][()] for key in (have_obs if obs_keys is None else obs_keys)}
+        ext = {key: g[key][()] for key in (have_extras if extras is None else extras)}
+        return Demo(obs=obs, actions=g["actions"][()], extras=ext, attrs=_read_attrs(g))
 
-    def load(self, task: str, k: int) -> Demo:
+    def load(self, task: str, k: int, obs_keys: Sequence[str] | None = None,
+             extras: Sequence[str] | None = None) -> Demo:
+        """Demonstration ``k`` of ``task``; ``obs_keys`` / ``extras``: only these (None: all)."""
         with h5py.File(self.path, "r") as f:
-            return self._load_group(f["data"][task][f"demo_{k}"])
+            return self._load_group(f["data"][task][f"demo_{k}"], obs_keys, extras)
 
-    def load_all(self) -> dict[str, list[Demo]]:
-        """Every demonstration, in memory: ``{task: [demo_0, demo_1, ...]}``."""
+    def load_all(self, obs_keys: Sequence[str] | None = None,
+                 extras: Sequence[str] | None = None) -> dict[str, list[Demo]]:
+        """Every demonstration, in memory: ``{task: [demo_0, demo_1, ...]}``. ``obs_keys`` /
+        ``extras``: keep only these observations / extras (None: all; a missing one raises
+        KeyError), e.g. what a policy reads, to hold a large file in less memory."""
         out = {}
         with h5py.File(self.path, "r") as f:
             for task in f["data"]:
                 group = f["data"][task]
-                out[task] = [self._load_group(group[f"demo_{k}"]) for k in range(len(group))]
+                out[task] = [self._load_group(group[f"demo_{k}"], obs_keys, extras)
+                             for k in range(len(group))]
         return out

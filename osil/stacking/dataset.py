@@ -193,8 +193,12 @@ def get_dataset(cfg: StackingDataConfig, split: str, progress: bool = True) -> P
     )
 
 
-def load_dataset(cfg: StackingDataConfig, split: str, progress: bool = True):
-    return DemoFile(get_dataset(cfg, split, progress), family=FAMILY).load_all()
+def load_dataset(cfg: StackingDataConfig, split: str, progress: bool = True,
+                 obs_keys: Sequence[str] | None = None, extras: Sequence[str] | None = None):
+    """``{task: [Demo]}`` of the ``split`` file (collected first if needed); ``obs_keys`` /
+    ``extras``: only these (None: all; ``osil.stacking.policy.DEMO_OBS_KEYS`` / ``DEMO_EXTRAS``
+    are what the policies read)."""
+    return DemoFile(get_dataset(cfg, split, progress), family=FAMILY).load_all(obs_keys, extras)
 
 
 def dataset_statistics(demos: dict[str, list[Demo]]) -> pd.DataFrame:

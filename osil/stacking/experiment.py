@@ -41,7 +41,15 @@ from osil.stacking import dagger as DG
 from osil.stacking import evaluation as EV
 from osil.stacking.dataset import data_key, layouts_for, load_dataset, seed_for, task_name
 from osil.stacking.network import StackingNetConfig, StackingPolicyNet
-from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+from osil.stacking.policy import (
+    DEMO_EXTRAS,
+    DEMO_OBS_KEYS,
+    PairSampler,
+    build_net,
+    loss_fn,
+    make_batch_fn,
+    policy_view,
+)
 from osil.train import Trainer, load_checkpoint
 
 FAMILY = "stacking"
@@ -88,8 +96,10 @@ def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
     if not split_of:
         raise ValueError(f"max_stages={cfg.max_stages} leaves no task of the {cfg.data_scale!r} "
                          "data: raise it or set None")
-    train, heldout = load_dataset(dcfg, "train", progress), load_dataset(dcfg, "heldout",
-                                                                         progress)
+    # only what the policies read (policy.DEMO_OBS_KEYS / DEMO_EXTRAS): the full records
+    # (positions, quaternions) stay on disk; ~2.6x less memory per step at 8 blocks
+    train, heldout = (load_dataset(dcfg, split, progress, obs_keys=DEMO_OBS_KEYS,
+                                   extras=DEMO_EXTRAS) for split in ("train", "heldout"))
     return StackingData({t: d for t, d in train.items() if t in split_of},
                         {t: d for t, d in heldout.items() if t in split_of}, split_of, dcfg)
 
@@ -199,7 +209,7 @@ def train_method(
                     bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
                     batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r)
                 atomic_write_bytes(rpath, pickle.dumps((new, rows)))
-            extra = DG.aggregate(extra, new)
+            extra = DG.aggregate(extra, policy_view(new))  # the file keeps every observation
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
         sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra)
         seed = seed_for(cfg.seed, cond, "round", r)

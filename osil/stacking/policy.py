@@ -34,6 +34,20 @@ from osil.stacking import network as N
 BLOCK_KEY = "block_rel"
 ROBOT_KEY = "gripper_state"
 TARGET_KEY = "actions_clean"
+# What the policy side reads of a demonstration (training pairs, conditioning, evaluation,
+# DAgger): ``experiment.load_data`` keeps only these in memory (2.6x fewer bytes per step at
+# 8 blocks than all five observations).
+DEMO_OBS_KEYS = (BLOCK_KEY, ROBOT_KEY)
+DEMO_EXTRAS = (TARGET_KEY, "actions_discrete", "stage_ends")
+
+
+def policy_view(demos: Mapping[str, Sequence[StoredDemo]]) -> dict[str, list[StoredDemo]]:
+    """``demos`` with only :data:`DEMO_OBS_KEYS` and :data:`DEMO_EXTRAS` (the arrays shared,
+    not copied): what :func:`experiment.load_data` holds, for demonstrations made in memory
+    (DAgger rollouts)."""
+    return {task: [StoredDemo({k: d.obs[k] for k in DEMO_OBS_KEYS}, d.actions,
+                              {k: d.extras[k] for k in DEMO_EXTRAS}, d.attrs) for d in ds]
+            for task, ds in demos.items()}
 
 
 # ------------------------------------------------------------------------------ collation
@@ -253,6 +267,6 @@ def build_net(config: N.StackingNetConfig, demos: Mapping[str, Sequence[StoredDe
 
 
 __all__ = [
-    "LearnedPolicy", "PairSampler", "TrainBatch", "build_net", "collate_demos", "collate_obs",
-    "loss_fn", "make_batch_fn", "to_train_batch",
+    "DEMO_EXTRAS", "DEMO_OBS_KEYS", "LearnedPolicy", "PairSampler", "TrainBatch", "build_net",
+    "collate_demos", "collate_obs", "loss_fn", "make_batch_fn", "policy_view", "to_train_batch",
 ]
