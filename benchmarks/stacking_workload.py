@@ -19,10 +19,12 @@ largest training task (most blocks, then most stages):
 * control steps per stage of the scripted demonstrator on that task.
 
 Episode phases are priced at their time limits (``max_steps``): an upper bound, since episodes end
-early on success or on a final failure. Training at the largest task's shapes is also an upper
-bound for batches without it. Collection is priced at the demonstrator's steps per stage times
-the stages of every demonstration (failed attempts, which are retried, not counted). GPU training
-is not measured here.
+early on success or on a final failure (DAgger's rollouts at the cost of recorded, labelled steps
+with round 1's mixture). Training at the largest task's shapes is also an upper bound for
+batches without it. Collection is priced at the demonstrator's steps per stage on that task
+times the stages of every demonstration, times the attempts per success seen there (failed
+attempts are retried): an estimate from a few demonstrations of one task. GPU training is not
+measured here.
 """
 
 from __future__ import annotations
@@ -100,16 +102,20 @@ def training_rate(cfg, method: str, T: int, N: int, stages: int) -> float:
     return B * K * _TIMED / (time.perf_counter() - tic)
 
 
-def seconds_per_step(cfg, spec, layout, demo, one_stage: bool = True) -> tuple[float, float]:
+def seconds_per_step(cfg, spec, layout, demo, one_stage: bool = True, record: bool = False,
+                     expert_beta: float = 0.0) -> tuple[float, float]:
     """Seconds per environment step of ``batch_envs`` episodes (one-stage ones by default) in
-    lockstep on one core (policy, physics, resets), and seconds per environment built (an
-    evaluation builds ``batch_envs`` per block count and worker, then reuses them)."""
+    lockstep on one core (policy, physics, resets; with ``record`` also the labeller on every
+    visited state and the recorded trajectories, as DAgger's rollouts), and seconds per
+    environment built (an evaluation builds ``batch_envs`` per block count and worker, then
+    reuses them)."""
     from osil.stacking import evaluation as EV
     from osil.stacking.dataset import task_name
 
     eps = EV.make_episodes({task_name(layout): [demo]}, cfg.batch_envs, seed=0, start_stages=0,
                            one_stage=one_stage)
-    _, stats = EV.run_episodes(spec, eps, workers=1, batch_envs=cfg.batch_envs)
+    _, stats = EV.run_episodes(spec, eps, workers=1, batch_envs=cfg.batch_envs, record=record,
+                               expert_beta=expert_beta)
     busy = stats["policy_s"] + stats["env_s"]
     return busy / stats["steps"], (stats["wall_s"] - busy) / min(len(eps), cfg.batch_envs)
 
@@ -141,15 +147,19 @@ def main(argv=None):
     w = X.workload(cfg)
     methods = X.resolve_methods(cfg, cfg.methods)
     stems = {X._stem(cfg, m): m for m in methods}  # one method per training run
-    rate, step_s = {}, {}
+    rate, step_s, roll_s = {}, {}, {}
     for stem, m in stems.items():
         rate[stem] = training_rate(cfg, m, T, N, S)
         net = StackingPolicyNet(X.net_config(cfg, m)).eval()
         copies = cfg.ensemble if X.net_config(cfg, m).conditioning == "full" else 1
-        step_s[stem], build_s = seconds_per_step(cfg, EV.NetSpec.from_net(net, copies), lay,
-                                                 demo)
+        spec = EV.NetSpec.from_net(net, copies)
+        step_s[stem], build_s = seconds_per_step(cfg, spec, lay, demo)
+        # DAgger's rollouts: recorded and labelled, with round 1's mixture (the costliest beta)
+        roll_s[stem], _ = seconds_per_step(cfg, spec, lay, demo, record=True,
+                                           expert_beta=cfg.dagger_beta)
         print(f"  {stem:22s} training {rate[stem]:8.1f} samples/s   acting "
-              f"{1e3 * step_s[stem]:.2f} ms per env step ({copies} copies)")
+              f"{1e3 * step_s[stem]:.2f} ms per env step ({copies} copies), rolling out for "
+              f"DAgger {1e3 * roll_s[stem]:.2f}")
     # the demonstrator succeeds early: whole episodes, so that resets weigh as in collection
     step_s["demo"], _ = seconds_per_step(cfg, EV.ScriptedSpec(dcfg.noise_std), lay, demo,
                                          one_stage=False)
@@ -163,6 +173,8 @@ def main(argv=None):
             return row["count"] / rate[row["item"]]
         if row.unit == "iterations":
             return 0.0
+        if row.phase == "dagger rollouts":
+            return float(row.max_steps) * roll_s[row["item"]]
         stem = row["item"] if row["item"] in step_s else (
             "demo" if row["item"] == "demo" else X._stem(cfg, row["item"]))
         return float(row.max_steps) * step_s[stem]

@@ -415,7 +415,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # iterate, all stages), not from small, so that small's budget choices (p = 0.8, weight
     # averaging, <= 2 stages) do not leak in. The rounds before the last are evaluated on 5
     # episodes per task (915 per round and method) rather than 100 (18 300): the paper reports
-    # no by-round table, and at 100 those evaluations would cost 16 x the final ones' episodes.
+    # no by-round table, and at 100 those would be 16 evaluations of 18 300 episodes each.
     # Stage-wise points every 5 000 iterations with 4 episodes per (task, stage): 40 points per
     # training run of 2 300 one-stage episodes each (560 on stage 1). Every 2 000 with 10, as
     # before, priced by benchmarks/stacking_workload.py (2026-12-13, one core, episodes at their

@@ -432,9 +432,15 @@ def _check_workload(cfg, res):
         assert h["iteration"].max() == w.loc[("training", stem, "iterations"), "count"], m
         assert sum(len(d) for d in tr.dagger_rows) == w.loc[
             ("dagger rollouts", stem, "episodes"), "count"], m
+        if tr.dagger_rows:
+            assert sum(int(d["steps"].sum()) for d in tr.dagger_rows) <= w.loc[
+                ("dagger rollouts", stem, "episodes"), "max_steps"], m
         cols = [c for c in h.columns if c.startswith("stage") and c.endswith("_episodes")]
         assert h[cols].fillna(0).to_numpy().sum() == w.loc[
             ("stage-wise", stem, "one-stage episodes"), "count"], m
+    later = {m for m in res.trained if cfg.eval_dagger_rounds and X.rounds_of(cfg, m) > 1}
+    assert set(w.loc["earlier rounds"].index.get_level_values("item")
+               if "earlier rounds" in w.index else []) == later
     if res.rounds is not None and len(res.rounds):
         for m, g in res.rounds.groupby("method"):
             last = X.rounds_of(cfg, m)
@@ -553,9 +559,9 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     assert X.bc_partner("dagger_continuous") == "bc_continuous"
     assert X.bc_partner("snapshot") == "snapshot_bc"
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
-                              dagger_rounds=2, stagewise_every_epochs=0,
+                              dagger_rounds=2, stagewise_every_epochs=1, bc_iterations=25,
                               round_eval_episodes_per_task=1,
-                              methods=("final_state_bc", "final_state"))
+                              methods=("final_state_bc", "final_state"))  # 25: a short epoch
     res = X.run(cfg, progress=False)
     r = res.rounds
     assert sorted(r["round"].unique()) == [0, 1, 2] and set(r["method"]) == {"final_state"}

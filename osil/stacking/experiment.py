@@ -464,7 +464,7 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
 def _stagewise_points(cfg: StackingConfig, iterations: int) -> int:
     """Stage-wise evaluation points in one ``Trainer.fit(iterations)`` (a history row at every
     epoch end and at the last iteration; a point where the row's epoch is a multiple)."""
-    if not cfg.stagewise_every_epochs:
+    if not cfg.stagewise_every_epochs or iterations <= 0:
         return 0
     ipe, every = cfg.iterations_per_epoch, max(1, cfg.stagewise_every_epochs)
     ends = list(range(ipe, iterations + 1, ipe))
@@ -474,7 +474,8 @@ def _stagewise_points(cfg: StackingConfig, iterations: int) -> int:
 
 
 def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.DataFrame:
-    """What :func:`run` does for ``cfg`` from nothing cached, counted from the config and the
+    """What :func:`run` does for ``cfg`` with no policy cached (the datasets are notebook 01's:
+    ``load_data`` collects them if missing), counted from the config and the
     task set without loading data: one row per (phase, item) with ``count`` and ``unit``, and
     for episodes ``max_steps``, the control steps at the time limits (an episode ends earlier on
     success or, for full episodes, on a final failure).
