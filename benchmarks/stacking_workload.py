@@ -40,12 +40,10 @@ _WARMUP, _TIMED = 1, 3  # training iterations (the first allocates)
 
 
 def _largest_task(cfg):
-    from osil.config import load_config
-    from osil.stacking.dataset import layouts_for
+    from osil.stacking.experiment import task_layouts
 
-    lays = layouts_for(load_config("stacking_data", cfg.data_scale))["train"]
-    lays = [lay for lay in lays if cfg.max_stages is None or len(lay.stages) <= cfg.max_stages]
-    return max(lays, key=lambda lay: (lay.num_blocks, lay.num_stages, str(lay)))
+    return max(task_layouts(cfg)["train"],
+               key=lambda lay: (lay.num_blocks, lay.num_stages, str(lay)))
 
 
 def _noisy_demos(layout, noise_std: float, n: int):

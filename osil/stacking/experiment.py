@@ -87,12 +87,19 @@ class StackingData:
     data_config: object
 
 
+def task_layouts(cfg: StackingConfig) -> dict[str, list]:
+    """``{"train": [...], "test": [...]}``: the layouts of ``cfg``'s data that ``cfg`` trains
+    and evaluates on (at most ``max_stages`` stages)."""
+    lays = layouts_for(load_config("stacking_data", cfg.data_scale))
+    return {split: [lay for lay in ls if cfg.max_stages is None
+                    or len(lay.stages) <= cfg.max_stages] for split, ls in lays.items()}
+
+
 def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
     dcfg = load_config("stacking_data", cfg.data_scale)
-    lays = layouts_for(dcfg)
-    keep = lambda lay: cfg.max_stages is None or len(lay.stages) <= cfg.max_stages  # noqa: E731
-    split_of = {task_name(lay): "train" for lay in lays["train"] if keep(lay)}
-    split_of.update({task_name(lay): "test" for lay in lays["test"] if keep(lay)})
+    lays = task_layouts(cfg)
+    split_of = {task_name(lay): "train" for lay in lays["train"]}
+    split_of.update({task_name(lay): "test" for lay in lays["test"]})
     if not split_of:
         raise ValueError(f"max_stages={cfg.max_stages} leaves no task of the {cfg.data_scale!r} "
                          "data: raise it or set None")
@@ -489,11 +496,9 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     from osil.stacking.task import STEPS_PER_STAGE
 
     methods = resolve_methods(cfg, methods or cfg.methods)
-    dcfg = load_config("stacking_data", cfg.data_scale)
-    lays = layouts_for(dcfg)
-    keep = lambda lay: cfg.max_stages is None or len(lay.stages) <= cfg.max_stages  # noqa: E731
-    train = [lay for lay in lays["train"] if keep(lay)]
-    heldout = train + [lay for lay in lays["test"] if keep(lay)]
+    lays = task_layouts(cfg)
+    train = lays["train"]
+    heldout = train + lays["test"]
     train_stages = sum(len(lay.stages) for lay in train)  # (task, stage start) pairs
     heldout_stages = sum(len(lay.stages) for lay in heldout)
 
@@ -602,7 +607,7 @@ __all__ = [
     "breakdown_beside_paper", "by_round", "checkpoint_path", "evaluate_demo",
     "evaluate_earlier_rounds", "evaluate_method", "head_comparison",
     "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
-    "success_by_stages", "train_method", "training_groups", "workload",
+    "success_by_stages", "task_layouts", "train_method", "training_groups", "workload",
 ]
 
 
