@@ -3,20 +3,21 @@
     python benchmarks/stacking_workload.py --scale paper   # or small, ci
 
 Counts come from the code: ``osil.stacking.experiment.workload`` (everything notebook 03 runs
-from an empty cache: training iterations and samples per training run, DAgger rollouts,
+with no policy cached: training iterations and samples per training run, DAgger rollouts,
 stage-wise points, evaluations) and the data config (notebook 01: demonstrations to collect,
 demonstrator evaluation). Unit costs are measured here, each on one CPU core, on the scale's
 largest training task (most blocks, then most stages):
 
 * training samples/s of the scale's network for each conditioning and head it trains, on a batch
-  of ``batch_tasks`` demonstrations as long as that task's scripted demonstration (a batch is
-  padded to its longest member and most blocks; with many tasks per batch it nearly always
-  holds a long one);
+  of ``batch_tasks`` demonstrations as long as the longest of ``--demos`` noisy demonstrations
+  of that task (a batch is padded to its longest member and most blocks; with many tasks per
+  batch it nearly always holds a long one);
 * seconds per environment step with each policy acting (its ensemble, ``batch_envs``
   environments in lockstep, untrained so that every episode runs to its time limit), and with
   the scripted demonstrator (the Demo row; collection: one environment, as a collection job),
   not counting the building of the environments (printed apart);
-* control steps per stage of the scripted demonstrator on that task.
+* control steps per stage, and attempts per success, of the noisy demonstrator on that task
+  (collection also labels every state noise-free, which is not timed here).
 
 Episode phases are priced at their time limits (``max_steps``): an upper bound, since episodes end
 early on success or on a final failure (DAgger's rollouts at the cost of recorded, labelled steps
