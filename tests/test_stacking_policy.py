@@ -415,8 +415,9 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
 
 
 def _check_workload(cfg, res):
-    """``X.workload`` counts what ``X.run`` did: episodes per evaluation (within their step
-    bound), iterations, rollouts and stage-wise episodes per training run."""
+    """``X.workload`` counts what ``X.run`` did: episodes per evaluation (their steps within
+    the bound), iterations, rollouts (their steps within the bound) and stage-wise episodes per
+    training run, which methods get earlier-round evaluations and how many episodes."""
     w = X.workload(cfg).set_index(["phase", "item", "unit"])
     ev = res.evaluations
     for m, g in ev.groupby("method"):
