@@ -149,8 +149,9 @@ def main(argv=None):
     rate, step_s, roll_s = {}, {}, {}
     for stem, m in stems.items():
         rate[stem] = training_rate(cfg, m, T, N, S)
-        net = StackingPolicyNet(X.net_config(cfg, m)).eval()
-        copies = cfg.ensemble if X.net_config(cfg, m).conditioning == "full" else 1
+        nc = X.net_config(cfg, m)
+        net = StackingPolicyNet(nc).eval()
+        copies = cfg.ensemble if nc.conditioning == "full" else 1
         spec = EV.NetSpec.from_net(net, copies)
         step_s[stem], build_s = seconds_per_step(cfg, spec, lay, demo)
         # DAgger's rollouts: recorded and labelled, with round 1's mixture (the costliest beta)
@@ -174,8 +175,7 @@ def main(argv=None):
             return 0.0
         if row.phase == "dagger rollouts":
             return float(row.max_steps) * roll_s[row["item"]]
-        stem = row["item"] if row["item"] in step_s else (
-            "demo" if row["item"] == "demo" else X._stem(cfg, row["item"]))
+        stem = row["item"] if row["item"] in step_s else X._stem(cfg, row["item"])  # a method
         return float(row.max_steps) * step_s[stem]
 
     w["cpu_hours"] = w.apply(cpu_s, axis=1) / 3600

@@ -125,7 +125,7 @@ class PairSampler(PairedSampler):
         step_extras: Sequence[str] = (TARGET_KEY, "actions_discrete"),
     ):
         super().__init__(demos, batch_tasks, pairs_per_demo, step_extras=step_extras,
-                         extra=extra, pad=True, obs_keys=(BLOCK_KEY, ROBOT_KEY))
+                         extra=extra, pad=True, obs_keys=DEMO_OBS_KEYS)
 
 
 @dataclass
