@@ -21,12 +21,138 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import numbers
 import os
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field, fields
 from typing import Any
 
+import numpy as np
+
+from osil.validate import check_choice, check_float, check_int, check_seed
+
 SCALES = ("ci", "small", "paper")
+
+# ------------------------------------------------------------------------------ field checks
+# Each config checks every field in its __post_init__, so direct construction,
+# dataclasses.replace and load_config's overrides are all covered. A check raises TypeError (wrong
+# type) or ValueError (out of range) naming "<Config>.<field>", the value and what is allowed,
+# and stores the value normalised (numpy scalars -> int / float / bool, lists -> tuples): the
+# configs stay hashable, config_dict stays JSON-ready and equal configs hash equally.
+
+
+def _label(cfg, name: str) -> str:
+    return f"{type(cfg).__name__}.{name}"
+
+
+def _store(cfg, name: str, value: Any) -> None:
+    object.__setattr__(cfg, name, value)  # the configs are frozen
+
+
+def _int(cfg, name: str, min: int, max: int | None = None) -> None:
+    _store(cfg, name, check_int(_label(cfg, name), getattr(cfg, name), min=min, max=max))
+
+
+def _optional_int(cfg, name: str, min: int, none: str) -> None:
+    """An int >= ``min`` or None (``none``: what None means, for the message)."""
+    value = getattr(cfg, name)
+    if value is None:
+        return
+    try:
+        _store(cfg, name, check_int(_label(cfg, name), value, min=min))
+    except (TypeError, ValueError) as e:
+        raise type(e)(f"{e} (or None: {none})") from None
+
+
+def _float(cfg, name: str, **bounds) -> None:
+    _store(cfg, name, check_float(_label(cfg, name), getattr(cfg, name), **bounds))
+
+
+def _choice(cfg, name: str, choices) -> None:
+    check_choice(_label(cfg, name), getattr(cfg, name), choices)
+
+
+def _bool(cfg, name: str) -> None:
+    value = getattr(cfg, name)
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{_label(cfg, name)} must be True or False, got {value!r} "
+                        f"({type(value).__name__})")
+    _store(cfg, name, bool(value))
+
+
+def _seed(cfg, name: str) -> None:
+    _store(cfg, name, check_seed(_label(cfg, name), getattr(cfg, name)))
+
+
+def _tuple(cfg, name: str, check_item: Callable[[str, Any], Any], what: str, *,
+           length: int | None = None, unique: bool = False) -> None:
+    """A non-empty tuple (a list is taken as one) of ``what``, each entry passed through
+    ``check_item(label, entry)``; ``length``: exactly that many; ``unique``: no repeats."""
+    label, value = _label(cfg, name), getattr(cfg, name)
+    if isinstance(value, list):
+        value = tuple(value)
+    if not isinstance(value, tuple):
+        hint = (f": for a single entry write ({value!r},)"
+                if isinstance(value, (str, numbers.Number)) else "")
+        raise TypeError(f"{label} must be a tuple of {what}, got {value!r} "
+                        f"({type(value).__name__}){hint}")
+    if length is not None and len(value) != length:
+        raise ValueError(f"{label} must have exactly {length} entries, {what}; got {value!r}")
+    if not value:
+        raise ValueError(f"{label} must be a non-empty tuple of {what}, got ()")
+    items = []
+    for i, v in enumerate(value):
+        try:
+            items.append(check_item(f"{label}[{i}]", v))
+        except (TypeError, ValueError) as e:
+            raise type(e)(f"{e} ({name} = {value!r})") from None
+    if unique and len(set(items)) < len(items):
+        raise ValueError(f"{label} must list each entry once, got {value!r}")
+    _store(cfg, name, tuple(items))
+
+
+def _positive_int(label: str, value: Any) -> int:
+    return check_int(label, value, min=1)
+
+
+def _positive_float(label: str, value: Any) -> float:
+    return check_float(label, value, min=0.0, min_open=True)
+
+
+def _bins(cfg) -> None:
+    # Every dimension needs 2 bins: StackingNetConfig refuses fewer, and one bin (always the
+    # centre 0) carries nothing. The grip may have more than 2: its command is binary (grip >= 0
+    # opens, osil.stacking.task) and both the stored bins (equal width over [-1, 1]) and the
+    # head's (the upper half opens) split any count >= 2 into close / open.
+    from osil.stacking.actions import ACTION_DIM  # numpy only
+
+    _tuple(cfg, name="bins", check_item=lambda label, v: check_int(label, v, min=2),
+           what="bin counts (dx, dy, dz, grip), each >= 2", length=ACTION_DIM)
+
+
+# ParticleConfig's default lists every architecture (tests/test_config_validation.py pins it to
+# osil.particle.models.ARCHITECTURES): only other names import that module, which pulls in
+# torch (~1.5 s in every process that imports this one, spawned data-collection workers too).
+_PARTICLE_ARCHITECTURES = ("plain_lstm", "lstm_attention", "final_state_attention")
+
+
+def _architecture(label: str, name: Any) -> str:
+    if name in _PARTICLE_ARCHITECTURES:
+        return name
+    from osil.particle.models import ARCHITECTURES
+
+    return check_choice(label, name, ARCHITECTURES)
+
+
+def _landmark_count(label: str, n: Any) -> int:
+    from osil.particle.env import check_num_landmarks  # local: avoid an import cycle
+
+    n = check_int(label, n)
+    try:
+        return check_num_landmarks(n)
+    except ValueError as e:
+        raise ValueError(f"{label}: {e}") from None
 
 
 @dataclass(frozen=True)
@@ -36,15 +162,16 @@ class ParticleConfig:
     landmarks: tuple[int, ...] = tuple(range(2, 11))
     """Numbers of landmarks N; each N gets its own dataset and its own policies."""
     demos_per_task: int = 100
-    """Training demonstrations per task. A task is the identity of the landmark to reach, so each
-    N has N tasks and N * demos_per_task training demonstrations."""
+    """Training demonstrations per task (>= 2: training pairs one with another). A task is the
+    identity of the landmark to reach, so each N has N tasks and N * demos_per_task training
+    demonstrations."""
     test_demos_per_task: int = 20
     """Held-out demonstrations per task (unseen demonstrations and initial configurations)."""
     episode_steps: int = 50
     """Control steps per episode (demonstrations and evaluation)."""
     noise_std: float = 0.1
     """Std of the Gaussian noise injected into the demonstrator's actions when collecting."""
-    architectures: tuple[str, ...] = ("plain_lstm", "lstm_attention", "final_state_attention")
+    architectures: tuple[str, ...] = _PARTICLE_ARCHITECTURES
     """Architectures to train, names from :data:`osil.particle.models.ARCHITECTURES`."""
     iterations_plain_lstm: int = 5000
     """Training iterations (minibatches) for the plain LSTM, per N."""
@@ -84,10 +211,22 @@ class ParticleConfig:
     """Master seed: data, initialisation, minibatches and evaluation derive from it."""
 
     def __post_init__(self):
-        from osil.particle.env import check_num_landmarks  # local: avoid an import cycle
-
-        for n in self.landmarks:
-            check_num_landmarks(n)
+        _tuple(self, "landmarks", _landmark_count, "landmark counts", unique=True)
+        # >= 2: the paired sampler conditions on one demonstration of a task and imitates
+        # another, and the training-split evaluation starts from another one than it shows
+        _int(self, "demos_per_task", 2)
+        _int(self, "test_demos_per_task", 1)
+        _int(self, "episode_steps", 1)
+        _float(self, "noise_std", min=0.0)
+        _tuple(self, "architectures", _architecture, "architecture names", unique=True)
+        for name in ("iterations_plain_lstm", "iterations_lstm_attention",
+                     "iterations_final_state_attention", "batch_tasks", "pairs_per_demo",
+                     "iterations_per_epoch", "eval_every_epochs", "curve_episodes",
+                     "eval_episodes", "demo_stride", "plain_lstm_hidden",
+                     "attention_lstm_hidden", "attention_dim", "mlp_hidden", "threads"):
+            _int(self, name, 1)
+        _float(self, "learning_rate", min=0.0, min_open=True)
+        _seed(self, "seed")
 
 
 @dataclass(frozen=True)
@@ -105,14 +244,16 @@ class StackingDataConfig:
     layouts_per_stage: int = 0
     """If > 0, at most this many layouts per stage count and split (0: all of them)."""
     demos_per_task: int = 40
-    """Successful training demonstrations per training layout (the paper: 1000)."""
+    """Successful training demonstrations per training layout (the paper: 1000; >= 2: training
+    pairs one with another)."""
     test_demos_per_task: int = 20
     """Successful demonstrations per layout held out for evaluation (conditioning on unseen
     demonstrations), for training and test layouts alike."""
     noise_std: float = 0.1
     """Std of the Gaussian noise injected into the demonstrator's actions (in [-1, 1])."""
     bins: tuple[int, ...] = (21, 21, 21, 2)
-    """Bins per action dimension of the stored discretised actions (dx, dy, dz, grip)."""
+    """Bins per action dimension of the stored discretised actions (dx, dy, dz, grip), each
+    >= 2."""
     demos_per_shard: int = 10
     """Demonstrations per collection job (the unit a killed collection resumes from)."""
     max_attempts_per_demo: int = 4
@@ -127,6 +268,20 @@ class StackingDataConfig:
     setting, for the Demo column and Table 7."""
     seed: int = 0
     """Master seed of block placements and injected noise."""
+
+    def __post_init__(self):
+        _seed(self, "split_seed")
+        _int(self, "train_max_stages", 1)
+        _int(self, "test_max_stages", 1)
+        _int(self, "layouts_per_stage", 0)
+        _int(self, "demos_per_task", 2)  # the policies' paired sampler needs two per task
+        _int(self, "test_demos_per_task", 1)
+        _float(self, "noise_std", min=0.0)
+        _bins(self)
+        for name in ("demos_per_shard", "max_attempts_per_demo", "workers",
+                     "demonstrator_max_stages", "demonstrator_episodes"):
+            _int(self, name, 1)
+        _seed(self, "seed")
 
 
 @dataclass(frozen=True)
@@ -215,7 +370,9 @@ def resolve_scale(scale: str) -> str:
 def load_config(experiment: str, scale: str, **overrides: Any):
     """The preset of ``experiment`` at ``scale`` with ``overrides`` applied (``None`` = keep).
 
-    Raises ``ValueError`` naming the unknown experiment, scale or field and the valid choices.
+    Raises ``ValueError`` naming the unknown experiment, scale or field and the valid choices;
+    a bad value is refused by the config class itself (``TypeError`` / ``ValueError`` naming the
+    field, the value and what is allowed). A list given for a tuple field is taken as a tuple.
     """
     if experiment not in _REGISTRY.configs:
         raise ValueError(
@@ -232,10 +389,7 @@ def load_config(experiment: str, scale: str, **overrides: Any):
             raise ValueError(
                 f"{experiment} config has no field {key!r}; valid fields: {', '.join(names)}"
             )
-        current = getattr(base, key)
-        if isinstance(current, tuple) and isinstance(value, list):
-            value = tuple(value)
-        changes[key] = value
+        changes[key] = value  # checked (and lists made tuples) by the config's __post_init__
     return dataclasses.replace(base, **changes)
 
 
@@ -298,9 +452,9 @@ class StackingConfig:
     run whose rollouts batched differently: the l2 DAGGER's spread). (l2 caught up only with
     twice the BC budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
     bins: tuple[int, ...] = (11, 11, 11, 2)
-    """Bins per action dimension of the discrete head."""
+    """Bins per action dimension of the discrete head (dx, dy, dz, grip), each >= 2."""
     dropout_p: float = 0.95
-    """Temporal dropout: share of demonstration steps thrown away (section 4.1; only the
+    """Temporal dropout: share of demonstration steps thrown away, in [0, 1) (section 4.1; only the
     full-demonstration variants read it). The ``small`` preset uses 0.8: our demonstrations are
     recorded at the control rate (~50 steps a stage), where 0.95 keeps 3 frames of a one-stage
     demonstration (0.8 keeps 10)."""
@@ -311,7 +465,8 @@ class StackingConfig:
     bc_iterations: int = 3000
     """Behavioural cloning iterations (also the pre-training of every DAgger variant)."""
     dagger_rounds: int = 2
-    """DAgger rounds after the BC pre-training (each: roll out, label, aggregate, retrain)."""
+    """DAgger rounds after the BC pre-training (each: roll out, label, aggregate, retrain); 0:
+    the DAgger methods are their BC pre-training."""
     dagger_episodes_per_task: int = 8
     """Rollouts per training task per DAgger round."""
     dagger_iterations: int = 1500
@@ -321,7 +476,7 @@ class StackingConfig:
     is its BC partner's evaluation): the "success by round" table of notebook 03. Costs one
     evaluation per intermediate round and method (none with one round)."""
     ema_decay: float = 0.0
-    """> 0: act with an exponential moving average of the weights (Polyak averaging, updated
+    """In (0, 1): act with an exponential moving average of the weights (Polyak averaging, updated
     after every step with this decay; it spans ~1/(1 - decay) iterations) instead of the last
     iterate: evaluation, stage-wise curves and DAgger rollouts use the average, training is
     unchanged. 0 = off (the last iterate, as the paper)."""
@@ -361,7 +516,7 @@ class StackingConfig:
     """Continuous head: ``l2`` on the grip too, or ``logistic`` (binary cross-entropy on the
     open/close sign; the greedy grip is +-1)."""
     grip_switch_weight: float = 1.0
-    """Loss weight of the (rare) samples whose grip label switches the last grip command."""
+    """Loss weight (> 0) of the (rare) samples whose grip label switches the last grip command."""
     attention_init_scale: float = 1.0
     """Initial scale of the attention scoring vectors (1: default init)."""
     pos_scale: float = 10.0
@@ -370,6 +525,44 @@ class StackingConfig:
     """Input preprocessing: gripper state (opening in m, grip command +-1) x these."""
     seed: int = 0
     """Master seed of network init, batches, rollouts and evaluation placements."""
+
+    def __post_init__(self):
+        from osil.stacking.methods import METHODS  # torch-free, unlike osil.stacking.experiment
+
+        _choice(self, "data_scale", SCALES)
+        # repeats allowed: experiment.resolve_methods drops them
+        _tuple(self, "methods", lambda label, m: check_choice(label, m, METHODS),
+               "method names")
+        _optional_int(self, "max_stages", 1, "all stages")
+        _int(self, "D", 1)
+        _int(self, "heads", 1)
+        _tuple(self, "hidden", _positive_int, "layer widths >= 1")
+        _choice(self, "action_head", ("discrete", "continuous"))
+        _bins(self)
+        _float(self, "dropout_p", min=0.0, max=1.0, max_open=True)  # 1 would keep no step
+        for name in ("batch_tasks", "pairs_per_demo", "bc_iterations"):
+            _int(self, name, 1)
+        _int(self, "dagger_rounds", 0)  # 0: the DAgger methods are their BC pre-training
+        _int(self, "dagger_episodes_per_task", 1)
+        _int(self, "dagger_iterations", 1)
+        _bool(self, "eval_dagger_rounds")
+        _float(self, "ema_decay", min=0.0, max=1.0, max_open=True)  # 1 would never move
+        _float(self, "dagger_beta", min=0.0, max=1.0)  # a probability per round
+        _int(self, "iterations_per_epoch", 1)
+        _int(self, "stagewise_every_epochs", 0)
+        for name in ("stagewise_episodes", "ensemble", "eval_episodes_per_task"):
+            _int(self, name, 1)
+        _optional_int(self, "round_eval_episodes_per_task", 1, "eval_episodes_per_task")
+        for name in ("eval_workers", "train_workers", "batch_envs", "torch_threads"):
+            _int(self, name, 1)
+        _choice(self, "grip_loss", ("l2", "logistic"))
+        # > 0: a weight of 0 drops the switch samples, and a batch of them alone would divide by 0
+        _float(self, "grip_switch_weight", min=0.0, min_open=True)
+        _float(self, "attention_init_scale", min=0.0, min_open=True)
+        _float(self, "pos_scale", min=0.0, min_open=True)
+        _tuple(self, "robot_scale", _positive_float, "factors > 0 for (opening, grip command)",
+               length=2)
+        _seed(self, "seed")
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:

@@ -11,7 +11,11 @@ Observation (a dict; arrays float32):
   position alone is not a Markov state, so the velocity is observed too;
 * ``landmarks`` ``(N, 2)``: landmark positions, in task-identity order.
 
-Action: ``(2,)`` force in ``[-1, 1]`` (clipped).
+Action: ``(2,)`` force in ``[-1, 1]``. Every action is checked before any state changes: it must
+be numeric (not bool, None, strings or objects), of exactly the spec's shape and finite, else
+``ValueError`` and the environment is as before the call. Finite values outside ``[-1, 1]`` are
+clipped rather than refused: noisy demonstrators and regression policies overshoot the bounds
+by design, and a saturated force is the physical reading of such an action.
 Dynamics (semi-implicit Euler, step ``DT``): ``v <- v + DT * (FORCE_SCALE * a - DAMPING * v)``,
 ``x <- x + DT * v``; the arena walls stop the agent (position clipped, that velocity component
 zeroed).
@@ -27,6 +31,9 @@ from __future__ import annotations
 import dm_env
 import numpy as np
 from dm_env import specs
+
+from osil.validate import check_action, check_int, check_seed
+from osil.validate import short_repr as _short
 
 MIN_LANDMARKS = 2
 MAX_LANDMARKS = 10
@@ -49,6 +56,19 @@ def check_num_landmarks(n: int) -> int:
             f"{n!r}: pick an integer N in {MIN_LANDMARKS}..{MAX_LANDMARKS}"
         )
     return int(n)
+
+
+def _make_rng(seed) -> np.random.Generator:
+    """A Generator from ``seed``: a Generator (used as is), ``None`` (fresh entropy), a
+    ``RandomState`` / ``SeedSequence`` / ``BitGenerator`` (as ``numpy.random.default_rng`` takes
+    them), or an int seed in ``[0, 2**32 - 1]``."""
+    if isinstance(seed, np.random.Generator):
+        return seed
+    if seed is None or isinstance(
+        seed, (np.random.RandomState, np.random.SeedSequence, np.random.BitGenerator)
+    ):
+        return np.random.default_rng(seed)
+    return np.random.default_rng(check_seed("seed", seed))
 
 
 def sample_configurations(
@@ -81,7 +101,8 @@ class BatchedParticleReaching:
     """``num_envs`` particle-reaching instances stepped together in numpy.
 
     ``reset(targets)`` starts new episodes (targets ``(E,)`` landmark indices); ``step(actions)``
-    advances all of them; ``observation()`` returns the batched observation dict.
+    advances all of them; ``observation()`` returns the batched observation dict. ``rng`` (a
+    ``Generator`` or ``RandomState``) draws the configurations.
     """
 
     def __init__(
@@ -91,10 +112,15 @@ class BatchedParticleReaching:
         rng: np.random.Generator,
         episode_steps: int = EPISODE_STEPS,
     ):
+        num_envs = check_int("num_envs", num_envs, min=1)
         self.num_envs = num_envs
         self.num_landmarks = check_num_landmarks(num_landmarks)
+        if not isinstance(rng, (np.random.Generator, np.random.RandomState)):
+            raise TypeError(
+                f"rng must be a numpy.random.Generator or RandomState, got {_short(rng)} "
+                f"({type(rng).__name__})")
         self.rng = rng
-        self.episode_steps = episode_steps
+        self.episode_steps = check_int("episode_steps", episode_steps, min=1)
         self.position = np.zeros((num_envs, 2))
         self.velocity = np.zeros((num_envs, 2))
         self.landmarks = np.zeros((num_envs, num_landmarks, 2))
@@ -136,8 +162,17 @@ class BatchedParticleReaching:
         return np.linalg.norm(self.position - goal, axis=-1)
 
     def step(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, bool]:
-        """Apply ``actions`` ``(E, 2)``; returns ``(observation, reward (E,), done)``."""
-        a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        """Apply ``actions`` ``(E, 2)``; returns ``(observation, reward (E,), done)``.
+
+        ``actions`` must be numeric, of shape exactly ``(E, 2)`` and finite, else ``ValueError``
+        with the state untouched; finite values are clipped to ``[-1, 1]``.
+        """
+        a = check_action(actions, (self.num_envs, 2), "actions", "must be (num_envs, 2) = {}")
+        return self._advance(a)
+
+    def _advance(self, actions: np.ndarray) -> tuple[dict[str, np.ndarray], np.ndarray, bool]:
+        """``step`` for already checked float64 ``actions``."""
+        a = np.clip(actions, -1.0, 1.0)
         self.velocity = self.velocity + DT * (FORCE_SCALE * a - DAMPING * self.velocity)
         pos = self.position + DT * self.velocity
         hit = np.abs(pos) > ARENA
@@ -157,9 +192,14 @@ class ParticleReaching(dm_env.Environment):
 
     Args:
         num_landmarks: N in 2..10.
-        target: the task (landmark index); ``None`` draws one per episode.
-        seed: seed or generator for every random choice.
-        episode_steps: actions per episode.
+        target: the task (landmark index in ``0..N-1``); ``None`` draws one per episode.
+        seed: an int in ``[0, 2**32 - 1]``, a ``Generator`` (used as is), a ``RandomState``
+            or ``None``; drives every random choice.
+        episode_steps: actions per episode (>= 1).
+
+    ``step`` checks the action before anything changes (see the module docstring), also on the
+    step that follows a LAST timestep, whose action dm_env ignores: a malformed action is a
+    caller's bug wherever it appears.
     """
 
     def __init__(
@@ -169,10 +209,11 @@ class ParticleReaching(dm_env.Environment):
         seed: int | np.random.Generator = 0,
         episode_steps: int = EPISODE_STEPS,
     ):
-        self._rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+        num_landmarks = check_num_landmarks(num_landmarks)
+        if target is not None:
+            target = check_int("target", target, min=0, max=num_landmarks - 1)
+        self._rng = _make_rng(seed)
         self._batch = BatchedParticleReaching(1, num_landmarks, self._rng, episode_steps)
-        if target is not None and not 0 <= target < num_landmarks:
-            raise ValueError(f"target must be a landmark index in 0..{num_landmarks - 1}")
         self._fixed_target = target
         self._needs_reset = True
 
@@ -191,9 +232,10 @@ class ParticleReaching(dm_env.Environment):
         return dm_env.restart(self._obs(self._batch.reset(np.array([target]))))
 
     def step(self, action) -> dm_env.TimeStep:
+        a = check_action(action, (2,))
         if self._needs_reset:
             return self.reset()
-        obs, reward, done = self._batch.step(np.asarray(action)[None])
+        obs, reward, done = self._batch._advance(a[None])
         if done:
             self._needs_reset = True
             return dm_env.termination(float(reward[0]), self._obs(obs))
@@ -215,7 +257,9 @@ class ParticleReaching(dm_env.Environment):
 
 
 def load(
-    num_landmarks: int, target: int | None = None, seed: int = 0, **kwargs
+    num_landmarks: int, target: int | None = None, seed: int | np.random.Generator | None = 0,
+    **kwargs
 ) -> ParticleReaching:
-    """The particle reaching environment with ``num_landmarks`` landmarks."""
+    """The particle reaching environment with ``num_landmarks`` landmarks (arguments checked
+    as in :class:`ParticleReaching`)."""
     return ParticleReaching(num_landmarks, target=target, seed=seed, **kwargs)

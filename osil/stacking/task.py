@@ -21,6 +21,12 @@ pads, enough for a 5 cm block and narrow enough to pass neighbours 10 cm away),
 ``grip < 0`` closes them (force-limited servos squeeze the block).  A binary command is
 robust to discretisation (any bin centre >= 0 opens) and to action noise.
 
+Every action is checked before any state changes (:meth:`StackingTask.check_action`): numeric
+(not bool, None, strings or objects), of shape exactly (4,) and finite, else ``ValueError`` and
+the environment is as before the call.  Finite values outside [-1, 1] are accepted as before:
+``dx, dy, dz`` are clipped to [-1, 1] (a saturated move; noisy demonstrators and regression
+policies overshoot the bounds by design) and ``grip`` is read by its sign only.
+
 Observation (all float32, blocks in label order):
 
 * ``block_rel`` (B, 3): block centre minus gripper position (Appendix B.1.1);
@@ -44,6 +50,8 @@ from dm_env import specs
 
 from osil.stacking import entities, outcomes
 from osil.stacking.layouts import Layout, LayoutError
+from osil.validate import check_action, check_float, check_int, check_seed
+from osil.validate import short_repr as _short
 
 PHYSICS_TIMESTEP = 0.002
 CONTROL_TIMESTEP = 0.04  # 20 substeps per control step, as in the Fetch environments
@@ -164,7 +172,14 @@ class BlockInitializer(composer.Initializer):
 
 
 class StackingTask(composer.Task):
-    """Stack ``layout``'s blocks with a Fetch arm.  See the module docstring."""
+    """Stack ``layout``'s blocks with a Fetch arm.  See the module docstring.
+
+    The options are checked here, each error naming the option: ``start_stage`` an int in
+    ``0..num_stages``; ``steps_per_stage`` an int >= 1; ``noslip_iterations`` an int >= 0;
+    ``block_size`` in ``(0, GRIPPER_OPENING)`` (a wider block cannot be grasped);
+    ``block_mass`` and ``max_delta`` > 0; ``min_separation``, ``tower_jitter`` and
+    ``yaw_jitter`` finite and >= 0; ``terminate_on_outcome`` a bool.
+    """
 
     def __init__(
         self,
@@ -182,12 +197,19 @@ class StackingTask(composer.Task):
         terminate_on_outcome: bool = True,
     ):
         self.layout = _as_layout(layout)
-        self.block_size = float(block_size)
-        self.steps_per_stage = int(steps_per_stage)
-        self.max_delta = float(max_delta)
-        self.min_separation = float(min_separation)
-        self.tower_jitter = float(tower_jitter)
-        self.yaw_jitter = float(yaw_jitter)
+        self.block_size = check_float(
+            "block_size", block_size, min=0.0, max=GRIPPER_OPENING, min_open=True, max_open=True)
+        block_mass = check_float("block_mass", block_mass, min=0.0, min_open=True)
+        self.steps_per_stage = check_int("steps_per_stage", steps_per_stage, min=1)
+        self.max_delta = check_float("max_delta", max_delta, min=0.0, min_open=True)
+        noslip_iterations = check_int("noslip_iterations", noslip_iterations, min=0)
+        self.min_separation = check_float("min_separation", min_separation, min=0.0)
+        self.tower_jitter = check_float("tower_jitter", tower_jitter, min=0.0)
+        self.yaw_jitter = check_float("yaw_jitter", yaw_jitter, min=0.0)
+        if not isinstance(terminate_on_outcome, (bool, np.bool_)):
+            raise TypeError(
+                f"terminate_on_outcome must be a bool, got {_short(terminate_on_outcome)} "
+                f"({type(terminate_on_outcome).__name__})")
         self.terminate_on_outcome = bool(terminate_on_outcome)
         self.set_start_stage(start_stage)
 
@@ -197,7 +219,7 @@ class StackingTask(composer.Task):
         frame.pos = entities.ROBOT_BASE_POS
         self.arm.add_mocap(self._arena)
         self.blocks = [
-            entities.Block(i, size=block_size, mass=block_mass)
+            entities.Block(i, size=self.block_size, mass=block_mass)
             for i in range(self.layout.num_blocks)
         ]
         self._block_joints = []
@@ -206,7 +228,7 @@ class StackingTask(composer.Task):
             self._block_joints.append(f.freejoint)
         opt = self._arena.mjcf_model.option
         opt.timestep = PHYSICS_TIMESTEP
-        opt.noslip_iterations = int(noslip_iterations)
+        opt.noslip_iterations = noslip_iterations
         opt.flag.warmstart = "enable"
         self.set_timesteps(control_timestep=CONTROL_TIMESTEP, physics_timestep=PHYSICS_TIMESTEP)
         self.initializer = BlockInitializer(self)
@@ -251,10 +273,9 @@ class StackingTask(composer.Task):
         self._on_table = np.array([t is None for t in sup])
 
     def set_start_stage(self, k: int) -> None:
-        """Start the following episodes with the first ``k`` stackings already done."""
-        if not 0 <= int(k) <= self.layout.num_stages:
-            raise ValueError(f"start_stage must be in 0..{self.layout.num_stages}, got {k}")
-        self.start_stage = int(k)
+        """Start the following episodes with the first ``k`` stackings already done (an int in
+        ``0..num_stages``)."""
+        self.start_stage = check_int("start_stage", k, min=0, max=self.layout.num_stages)
 
     @property
     def time_limit_steps(self) -> int:
@@ -398,9 +419,28 @@ class StackingTask(composer.Task):
         self._num_steps = 0
         self._limit = self.time_limit_steps
 
+    @staticmethod
+    def check_action(action) -> list:
+        """``action`` as a list of 4 numbers if it is numeric, of shape (4,) and finite; else
+        ``ValueError`` naming the problem.  Values are not bounded (see the module docstring).
+
+        :func:`osil.validate.check_action`: ~1 us, against a control step of ~0.4 ms at
+        2 blocks.
+        """
+        try:
+            return check_action(action, (4,)).tolist()
+        except ValueError as e:
+            if str(e).endswith("at index 3"):
+                raise ValueError(f"{e} (grip)") from None
+            raise
+
     def before_step(self, physics, action, random_state):
-        """Map the action to the mocap target and the finger servo targets."""
-        a = action.tolist() if isinstance(action, np.ndarray) else [float(x) for x in action]
+        """Check the action (:meth:`check_action`, before anything changes), then map it to the
+        mocap target and the finger servo targets."""
+        self._apply_action(self.check_action(action))
+
+    def _apply_action(self, a: list) -> None:
+        """``before_step`` for an already checked action (a list of 4 finite numbers)."""
         delta = self.max_delta
         mp = self._mocap_row
         lo, hi = self._ws_lo_f, self._ws_hi_f
@@ -582,6 +622,10 @@ class StackingEnvironment(composer.Environment):
     cached indices -- instead of composer's per-substep hooks and observation buffers, which
     cost more than the physics at 2 blocks.  The MJCF is compiled once per environment
     (``recompile_mjcf_every_episode=False``); resets only re-place the props.
+
+    ``step`` checks the action (:meth:`StackingTask.check_action`) before anything changes,
+    also on the step that follows a LAST timestep, whose action dm_env ignores: a malformed
+    action is a caller's bug wherever it appears.
     """
 
     def __init__(self, task: StackingTask, random_state=None, **kwargs):
@@ -605,13 +649,14 @@ class StackingEnvironment(composer.Environment):
         return ts._replace(observation=self._task.observe())
 
     def step(self, action):
+        task = self._task
+        a = task.check_action(action)
         if self._reset_next_step:
             self._reset_next_step = False
             return self.reset()
-        task = self._task
         physics = self._physics_proxy
         if self._direct_hooks:
-            task.before_step(physics, action, self._random_state)
+            task._apply_action(a)
         else:
             self._hooks.before_step(physics, action, self._random_state)
         task.advance(physics, self._n_sub)
@@ -641,15 +686,19 @@ def load(
 ) -> StackingEnvironment:
     """Build the stacking environment for ``layout`` (a string such as ``"ab cde"``).
 
-    ``seed``: an int, a ``numpy.random.Generator`` (an int seed is drawn from it) or a
-    ``RandomState``; it drives the block placement of every episode.  ``start_stage=k``
-    starts each episode with the first ``k`` stackings done (also settable later with
-    ``env.task.set_start_stage(k)``).  ``options`` go to :class:`StackingTask` (block_size,
-    block_mass, steps_per_stage, max_delta, noslip_iterations, min_separation, tower_jitter,
-    yaw_jitter, terminate_on_outcome).  Raises ``LayoutError`` for an invalid layout.
+    ``seed``: an int in ``[0, 2**32 - 1]``, a ``numpy.random.Generator`` (an int seed is drawn
+    from it), a ``RandomState`` or ``None`` (fresh entropy); it drives the block placement of
+    every episode.  ``start_stage=k`` starts each episode with the first ``k`` stackings done
+    (also settable later with ``env.task.set_start_stage(k)``).  ``options`` go to
+    :class:`StackingTask` (block_size, block_mass, steps_per_stage, max_delta,
+    noslip_iterations, min_separation, tower_jitter, yaw_jitter, terminate_on_outcome).
+    Raises ``LayoutError`` for an invalid layout, ``ValueError`` / ``TypeError`` naming the
+    argument for an invalid seed or option.
     """
     layout = _as_layout(layout)
     if isinstance(seed, np.random.Generator):
         seed = int(seed.integers(2**31 - 1))
+    elif seed is not None and not isinstance(seed, np.random.RandomState):
+        seed = check_seed("seed", seed)
     task = StackingTask(layout, start_stage=start_stage, **options)
     return StackingEnvironment(task, random_state=seed)
