@@ -1,10 +1,25 @@
-"""Atomic file writes and the project's standard locations (repository root, cache)."""
+"""Atomic file writes, checked files and the project's standard locations (repository root,
+cache).
+
+Checked files (:func:`atomic_write_checked`, :func:`read_checked`; pickles and checkpoints are
+written this way) start with a 48-byte header::
+
+    magic b"OSILCHK1" (8 bytes) | payload length, uint64 little-endian (8) | sha256(payload) (32)
+
+followed by the payload. Reading compares the length and the digest, so a truncated, overwritten
+or foreign file raises :class:`CorruptFileError` (naming the file and the fix) instead of loading
+wrong values or failing inside the unpickler.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import os
+import pickle
+import struct
 import tempfile
 from pathlib import Path
+from typing import Any
 
 
 def repo_root() -> Path:
@@ -39,12 +54,14 @@ def temp_path_for(path: str | Path) -> Path:
     return Path(tmp)
 
 
-def atomic_write_bytes(path: str | Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` so that readers see the old file or the new one, never half."""
+def atomic_write_bytes(path: str | Path, data: bytes, *more: bytes) -> None:
+    """Write ``data`` (then each of ``more``) to ``path`` so that readers see the old file or the
+    new one, never half."""
     tmp = temp_path_for(path)
     try:
         with open(tmp, "wb") as f:
-            f.write(data)
+            for chunk in (data, *more):
+                f.write(chunk)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, path)
@@ -55,3 +72,74 @@ def atomic_write_bytes(path: str | Path, data: bytes) -> None:
 
 def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
+
+
+class CorruptFileError(ValueError):
+    """A cached file that cannot be trusted: truncated, overwritten, not the expected format, or
+    written by code that can no longer read it. ``CorruptFileError(path, reason, fix)``; the
+    message names the file, what is wrong and the fix (by default: delete it; the project
+    rebuilds it on the next run)."""
+
+    def __init__(self, path: str | Path, reason: str = "is corrupt",
+                 fix: str = "delete it; it will be rebuilt"):
+        self.path = Path(path)
+        self.reason = reason
+        self.fix = fix
+        super().__init__(f"{self.path} {reason}: {fix}")
+
+    def __reduce__(self):  # rebuilt from its parts when it crosses a process pool
+        return type(self), (self.path, self.reason, self.fix)
+
+
+CHECKED_MAGIC = b"OSILCHK1"
+_HEADER = struct.Struct(f"<{len(CHECKED_MAGIC)}sQ32s")
+
+
+def atomic_write_checked(path: str | Path, data: bytes) -> None:
+    """Write ``data`` atomically behind a header carrying its length and sha256 (read it back
+    with :func:`read_checked`)."""
+    data = memoryview(data).cast("B")
+    header = _HEADER.pack(CHECKED_MAGIC, len(data), hashlib.sha256(data).digest())
+    atomic_write_bytes(path, header, data)
+
+
+def read_checked(path: str | Path) -> bytes:
+    """The payload of a file written by :func:`atomic_write_checked`; raises
+    :class:`CorruptFileError` if it is truncated, longer, altered or has no header (written in
+    another format), ``FileNotFoundError`` if it does not exist."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        raw = f.read()
+    if not raw.startswith(CHECKED_MAGIC):
+        if CHECKED_MAGIC.startswith(raw):
+            raise CorruptFileError(path, f"is truncated ({len(raw)} bytes, not even a header)")
+        raise CorruptFileError(
+            path, "has no osil checksum header (written by an older osil version, or not an "
+            "osil file)")
+    if len(raw) < _HEADER.size:
+        raise CorruptFileError(path, f"is truncated ({len(raw)} bytes, not even a header)")
+    _, length, digest = _HEADER.unpack_from(raw)
+    payload = memoryview(raw)[_HEADER.size:]
+    if len(payload) != length:
+        what = "truncated" if len(payload) < length else "longer than written"
+        raise CorruptFileError(
+            path, f"is {what} ({len(payload)} bytes of data, its header says {length})")
+    if hashlib.sha256(payload).digest() != digest:
+        raise CorruptFileError(path, "does not match its sha256 checksum (the file is corrupted)")
+    return bytes(payload)
+
+
+def save_pickle(path: str | Path, obj: Any) -> None:
+    """Pickle ``obj`` to ``path`` atomically, as a checked file."""
+    atomic_write_checked(path, pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL))
+
+
+def load_pickle(path: str | Path) -> Any:
+    """Unpickle a file written by :func:`save_pickle`; :class:`CorruptFileError` if the file is
+    damaged or cannot be unpickled by this code (its classes changed since it was written)."""
+    data = read_checked(path)
+    try:
+        return pickle.loads(data)
+    except Exception as exc:  # intact bytes this code cannot rebuild: a stale cache entry
+        raise CorruptFileError(
+            path, f"cannot be unpickled by this code ({type(exc).__name__}: {exc})") from exc

@@ -10,6 +10,10 @@
   after every ``checkpoint_every`` epochs and at the end; ``fit`` resumes from one if present.
   A checkpoint whose metadata (architecture, model config) differs is refused with
   :class:`CheckpointError`.
+* A checkpoint is a checked file (:func:`osil.io.atomic_write_checked`: a header with its
+  length and sha256, then the ``torch.save`` bytes). A truncated or altered one, one without the
+  header (an older osil's format) or one torch cannot load raises
+  :class:`osil.io.CorruptFileError` naming the file; it is never loaded.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from osil.io import atomic_write_bytes
+from osil.io import CorruptFileError, atomic_write_checked, read_checked
 
 
 class CheckpointError(ValueError):
@@ -43,21 +47,28 @@ class Callback:
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> None:
+    """Write ``payload`` (``torch.save``-able) atomically as a checked file."""
     buf = io.BytesIO()
     torch.save(payload, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    atomic_write_checked(path, buf.getbuffer())
 
 
 def load_checkpoint(path: str | Path, meta: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Load a checkpoint, checking that its metadata matches ``meta`` key by key."""
+    """Load a checkpoint, checking its digest (:class:`osil.io.CorruptFileError` if it fails)
+    and that its metadata matches ``meta`` key by key (:class:`CheckpointError` if not)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(
             f"no checkpoint at {path}: train the policy first (run its notebook or the "
             "training function), or point to an existing checkpoint"
         )
-    payload = torch.load(path, map_location="cpu", weights_only=False)
-    found = payload.get("meta", {})
+    data = read_checked(path)
+    try:
+        payload = torch.load(io.BytesIO(data), map_location="cpu", weights_only=False)
+        found = payload.get("meta", {})
+    except Exception as exc:  # intact bytes this torch/osil cannot load: a stale checkpoint
+        raise CorruptFileError(
+            path, f"cannot be loaded by this torch/osil ({type(exc).__name__}: {exc})") from exc
     for key, want in (meta or {}).items():
         if found.get(key) != want:
             raise CheckpointError(

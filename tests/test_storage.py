@@ -1,3 +1,6 @@
+import threading
+import time
+
 import h5py
 import numpy as np
 import pytest
@@ -86,29 +89,44 @@ def test_failed_write_keeps_the_old_file(tmp_path, rng):
     assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]  # no temporary left behind
 
 
-_CALLS = []
+_ARMED = []
+_CALLS = []  # the seed of every shard the worker computed, in this process
 
 
 def _worker(shard):
     task, seed = shard
-    if seed == 3 and _CALLS.count("armed"):
+    if seed == 3 and _ARMED:
         raise KeyboardInterrupt("killed mid-collection")
+    _CALLS.append(seed)
     rng = np.random.default_rng(seed)
     return {task: [_demo(rng, k=seed), _demo(rng, k=seed)]}
 
 
-def test_collection_resumes_without_loss_or_duplicates(tmp_path):
+@pytest.fixture
+def calls():
+    _ARMED.clear()
+    _CALLS.clear()
+    yield _CALLS
+    _ARMED.clear()
+    _CALLS.clear()
+
+
+def test_collection_resumes_without_loss_or_duplicates(tmp_path, calls):
     shards = [("a", 0), ("b", 1), ("a", 2), ("b", 3), ("a", 4)]
     meta = dict(family="toy", env_kwargs={}, config_hash="h1", progress=False)
     clean = C.collect_sharded(tmp_path / "clean.h5", shards, _worker, **meta)
 
-    _CALLS.append("armed")
+    _ARMED.append(True)
+    calls.clear()
     with pytest.raises(KeyboardInterrupt):
         C.collect_sharded(tmp_path / "resumed.h5", shards, _worker, **meta)
     done = sorted(p.name for p in (tmp_path / "resumed.h5.shards").iterdir())
     assert done == ["shard_00000.h5", "shard_00001.h5", "shard_00002.h5"]
-    _CALLS.clear()
+    assert calls == [0, 1, 2]
+    _ARMED.clear()
+    calls.clear()
     resumed = C.collect_sharded(tmp_path / "resumed.h5", shards, _worker, **meta)
+    assert calls == [3, 4]  # finished shards are kept, not computed again
     assert not (tmp_path / "resumed.h5.shards").exists()
 
     a, b = DemoFile(clean).load_all(), DemoFile(resumed).load_all()
@@ -117,6 +135,115 @@ def test_collection_resumes_without_loss_or_duplicates(tmp_path):
         assert [d.attrs["seed"] for d in a[task]] == [d.attrs["seed"] for d in b[task]]
         for x, y in zip(a[task], b[task]):
             np.testing.assert_array_equal(x.actions, y.actions)
+    calls.clear()  # a finished file is loaded, not collected again
+    assert C.collect_sharded(tmp_path / "resumed.h5", shards, _worker, **meta) == resumed
+    assert calls == []
+
+
+def test_stale_and_damaged_shards_are_redone(tmp_path, calls):
+    shards = [("a", 0), ("b", 1), ("a", 2)]
+    out = tmp_path / "d.h5"
+    shard_dir = tmp_path / "d.h5.shards"
+    C._run_shard((_worker, shards[0], shard_dir / "shard_00000.h5",
+                  dict(family="toy", env_kwargs={}, config_hash="old")))
+    C._run_shard((_worker, shards[1], shard_dir / "shard_00001.h5",
+                  dict(family="toy", env_kwargs={}, config_hash="h1")))
+    C._run_shard((_worker, shards[2], shard_dir / "shard_00002.h5",
+                  dict(family="toy", env_kwargs={}, config_hash="h1")))
+    with h5py.File(shard_dir / "shard_00002.h5") as h:  # where an array's bytes are
+        offset = h["data/a/demo_1/actions"].id.get_offset()
+    with open(shard_dir / "shard_00002.h5", "r+b") as f:
+        f.seek(offset)
+        f.write(b"\xff" * 8)
+    calls.clear()
+    C.collect_sharded(out, shards, _worker, family="toy", env_kwargs={}, config_hash="h1",
+                      progress=False)
+    assert calls == [0, 2]  # another config's shard and the damaged one; shard 1 is kept
+    assert [d.attrs["seed"] for d in DemoFile(out).load_all()["a"]] == [0, 0, 2, 2]
+
+
+def test_existing_file_of_another_config_hash_is_refused(tmp_path, calls):
+    shards = [("a", 0)]
+    out = C.collect_sharded(tmp_path / "d.h5", shards, _worker, family="toy", env_kwargs={},
+                            config_hash="h1", progress=False)
+    with pytest.raises(SchemaError, match=r"d\.h5 was collected for config hash 'h1', but config "
+                                          r"hash 'h2' was asked for: delete it"):
+        C.collect_sharded(out, shards, _worker, family="toy", env_kwargs={}, config_hash="h2",
+                          progress=False)
+    with pytest.raises(SchemaError, match="'toy' demonstrations, not 'particle'"):
+        C.collect_sharded(out, shards, _worker, family="particle", env_kwargs={},
+                          config_hash="h1", progress=False)
+
+
+def test_finished_file_in_a_read_only_cache_is_checked_without_the_lock(tmp_path, calls,
+                                                                         monkeypatch):
+    meta = dict(family="toy", env_kwargs={}, config_hash="h1", progress=False)
+    out = C.collect_sharded(tmp_path / "d.h5", [("a", 0)], _worker, **meta)
+
+    class ReadOnly(C.FileLock):
+        def acquire(self, *args, **kwargs):
+            raise PermissionError(13, "Permission denied", str(self.lock_file))
+
+    monkeypatch.setattr(C, "FileLock", ReadOnly)
+    calls.clear()
+    assert C.collect_sharded(out, [("a", 0)], _worker, **meta) == out and calls == []
+    with pytest.raises(SchemaError, match="config hash 'h1', but config hash 'h2'"):
+        C.collect_sharded(out, [("a", 0)], _worker, **{**meta, "config_hash": "h2"})
+    with pytest.raises(PermissionError):  # nothing to check: collecting needs the lock
+        C.collect_sharded(tmp_path / "new.h5", [("a", 0)], _worker, **meta)
+
+
+def test_leftovers_of_a_killed_run_are_cleaned(tmp_path, calls):
+    shards = [("a", 0), ("b", 1), ("a", 2), ("b", 3)]
+    meta = dict(family="toy", env_kwargs={}, config_hash="h1", progress=False)
+    out = tmp_path / "d.h5"
+    shard_dir = tmp_path / "d.h5.shards"
+    # a merge killed at its temp file, a shard killed at its temp file, a shard of a longer
+    # shard list: all left by a killed run
+    leftovers = [tmp_path / ".d.h5.k1l2e3d.tmp", shard_dir / ".shard_00001.h5.x9y8.tmp",
+                 shard_dir / "shard_00007.h5"]
+    shard_dir.mkdir()
+    for path in leftovers:
+        path.write_bytes(b"half written")
+    _ARMED.append(True)  # this run stops at shard 3: the cleaning happened before the work
+    with pytest.raises(KeyboardInterrupt):
+        C.collect_sharded(out, shards, _worker, **meta)
+    assert not any(path.exists() for path in leftovers)
+    assert sorted(p.name for p in shard_dir.iterdir()) == [f"shard_0000{i}.h5" for i in range(3)]
+    _ARMED.clear()
+    C.collect_sharded(out, shards, _worker, **meta)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".d.h5.lock", "d.h5"]
+    assert calls == [0, 1, 2, 3]
+
+    # killed between the merge and removing the shard folder: removed by the next run
+    shard_dir.mkdir()
+    (shard_dir / "shard_00000.h5").write_bytes(b"stale")
+    (tmp_path / ".d.h5.abc.tmp").write_bytes(b"half written")
+    calls.clear()
+    C.collect_sharded(out, shards, _worker, **meta)
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".d.h5.lock", "d.h5"]
+    assert calls == []
+
+
+def test_temp_files_are_cleaned_only_under_the_lock(tmp_path, calls):
+    """A run that finds the lock held waits, and touches nothing until it holds the lock."""
+    from filelock import FileLock
+
+    out = tmp_path / "d.h5"
+    live = tmp_path / ".d.h5.live.tmp"  # the holder's file being written
+    holder = FileLock(C.lock_path(out))
+    holder.acquire()
+    live.write_bytes(b"being written")
+    result = {}
+    thread = threading.Thread(target=lambda: result.setdefault("path", C.collect_sharded(
+        out, [("a", 0)], _worker, family="toy", env_kwargs={}, config_hash="h1",
+        progress=False)))
+    thread.start()
+    time.sleep(0.5)
+    assert thread.is_alive() and live.exists() and not out.exists() and calls == []
+    holder.release()
+    thread.join(30)
+    assert result["path"] == out and not live.exists() and calls == [0]
 
 
 def test_collection_with_a_process_pool(tmp_path):

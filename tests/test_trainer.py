@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from osil.config import load_config
+from osil.io import CorruptFileError
 from osil.particle import experiment as E
 from osil.train import CheckpointError, Trainer, load_checkpoint
 
@@ -85,7 +86,17 @@ def test_missing_checkpoint_says_what_to_do(tmp_path):
         load_checkpoint(tmp_path / "none.pt")
 
 
-def test_particle_policy_checkpoint_round_trip(tmp_path):
+def test_damaged_checkpoint_is_refused_not_loaded(tmp_path):
+    t = _setup(tmp_path)
+    t.fit(10, progress=False)
+    path = tmp_path / "ck.pt"
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.raises(CorruptFileError, match=r"ck\.pt is truncated.*delete it; it will be "
+                                               "rebuilt"):
+        _setup(tmp_path)
+
+
+def test_particle_policy_checkpoint_round_trip(tmp_path, monkeypatch):
     cfg = load_config("particle", "ci", landmarks=[2])
     model, _ = E.train_policy(cfg, "final_state_attention", 2, progress=False)
     path = E.checkpoint_path(cfg, "final_state_attention", 2)
@@ -94,7 +105,11 @@ def test_particle_policy_checkpoint_round_trip(tmp_path):
         torch.testing.assert_close(a, b)
     with pytest.raises(CheckpointError, match="architecture"):
         E.load_policy(path, "lstm_attention", 2, cfg)
-    # finished policies are loaded, not retrained
+    # finished policies are loaded, not retrained: no step runs, the checkpoint is not rewritten
+    before = path.stat()
+    monkeypatch.setattr(Trainer, "step", lambda self: pytest.fail("a finished policy retrained"))
     again, hist = E.train_policy(cfg, "final_state_attention", 2, progress=False)
+    after = path.stat()
+    assert (after.st_ino, after.st_mtime_ns) == (before.st_ino, before.st_mtime_ns)
     assert len(hist) == cfg.iterations_final_state_attention // cfg.iterations_per_epoch
     np.testing.assert_allclose(again.context.weight.detach(), model.context.weight.detach())
