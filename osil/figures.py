@@ -1,9 +1,13 @@
 """The one helper that writes figures (PNG + PDF) and tables (CSV + Markdown), with a manifest.
 
 Every artefact in ``figures/`` is written through :class:`Outputs`, and ``figures/manifest.json``
-records for each one the notebook, scale, seeds, commit and date that produced it, plus the
-config. Runs at ``ci`` scale write into a scratch folder (``scratch/figures-ci`` or
-``$OSIL_FIGURES_DIR``) and never touch ``figures/``.
+has one entry per written file, keyed by its file name (``"fig3_stacking_success.png"``): its
+``kind`` (figure or table), ``files`` (every file of the save call that wrote it, itself
+included), ``caption``, and the ``notebook``, ``scale``, ``seeds``, ``commit``, ``date`` and
+``config`` that produced it. Keys are file names, not save names, because a figure and a table
+may share a name (``stacking_task_set.png`` and ``stacking_task_set.csv``) and must not
+overwrite each other's entries. Runs at ``ci`` scale write into a scratch folder
+(``scratch/figures-ci`` or ``$OSIL_FIGURES_DIR``) and never touch ``figures/``.
 """
 
 from __future__ import annotations
@@ -74,16 +78,16 @@ class Outputs:
         self.directory.mkdir(parents=True, exist_ok=True)
         self.commit = git_commit()
 
-    def _record(self, name: str, files: list[str], kind: str, caption: str) -> None:
+    def _record(self, files: list[str], kind: str, caption: str) -> None:
         # notebooks may run side by side: serialise the manifest's read-modify-write
         with open(self.directory / ".manifest.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            self._record_locked(name, files, kind, caption)
+            self._record_locked(files, kind, caption)
 
-    def _record_locked(self, name: str, files: list[str], kind: str, caption: str) -> None:
+    def _record_locked(self, files: list[str], kind: str, caption: str) -> None:
         path = self.directory / MANIFEST
         manifest = json.loads(path.read_text()) if path.exists() else {}
-        manifest[name] = {
+        entry = {
             "kind": kind,
             "files": files,
             "caption": caption,
@@ -94,6 +98,8 @@ class Outputs:
             "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "config": self.config,
         }
+        for file in files:  # one entry per file: see the module docstring
+            manifest[file] = entry
         text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
         atomic_write_text(path, text)
 
@@ -108,7 +114,7 @@ class Outputs:
             path = self.directory / f"{name}.{ext}"
             atomic_write_bytes(path, buf.getvalue())
             paths.append(path)
-        self._record(name, [p.name for p in paths], "figure", caption)
+        self._record([p.name for p in paths], "figure", caption)
         return paths
 
     def save_table(self, df, name: str, caption: str = "", float_format: str = "%.1f"):
@@ -123,5 +129,5 @@ class Outputs:
             flat.index = [" / ".join(str(c) for c in row) for row in flat.index]
         md = (f"{caption}\n\n" if caption else "") + flat.to_markdown(floatfmt=float_format[1:])
         atomic_write_text(md_path, md + "\n")
-        self._record(name, [csv_path.name, md_path.name], "table", caption)
+        self._record([csv_path.name, md_path.name], "table", caption)
         return [csv_path, md_path]

@@ -77,9 +77,43 @@ def test_outputs_write_files_and_manifest(tmp_path):
     names = sorted(p.name for p in tmp_path.iterdir() if not p.name.startswith("."))
     assert names == ["fig.pdf", "fig.png", "manifest.json", "tab.csv", "tab.md"]
     manifest = json.loads((tmp_path / "manifest.json").read_text())
-    assert manifest["fig"]["notebook"] == "99_test.ipynb"
-    assert manifest["tab"]["seeds"] == {"seed": 3}
-    assert {"commit", "date", "scale", "config"} <= set(manifest["fig"])
+    assert sorted(manifest) == ["fig.pdf", "fig.png", "tab.csv", "tab.md"]  # keyed by file
+    assert manifest["fig.png"]["notebook"] == "99_test.ipynb"
+    assert manifest["fig.pdf"]["files"] == ["fig.png", "fig.pdf"]
+    assert manifest["tab.md"]["seeds"] == {"seed": 3}
+    assert manifest["tab.csv"]["caption"] == "cap"
+    assert {"commit", "date", "scale", "config"} <= set(manifest["fig.png"])
+
+
+def test_a_table_and_a_figure_of_one_name_keep_both_entries(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Outputs("99_test.ipynb", "small", {"seed": 0}, directory=tmp_path)
+    out.save_table(pd.DataFrame({"a": [1.0]}), "same", caption="the table")
+    fig, ax = plt.subplots()
+    out.save_figure(fig, "same", caption="the figure")
+    plt.close(fig)
+    text = (tmp_path / "manifest.json").read_text()
+    manifest = json.loads(text)
+    assert sorted(manifest) == ["same.csv", "same.md", "same.pdf", "same.png"]
+    for name in ("same.csv", "same.md"):
+        assert manifest[name]["kind"] == "table" and manifest[name]["caption"] == "the table"
+        assert manifest[name]["files"] == ["same.csv", "same.md"]
+    for name in ("same.png", "same.pdf"):
+        assert manifest[name]["kind"] == "figure" and manifest[name]["caption"] == "the figure"
+    assert text == json.dumps(dict(sorted(manifest.items())), indent=2) + "\n"  # the style
+
+
+def test_committed_manifest_lists_only_files_that_exist():
+    figures = repo_root() / "figures"
+    manifest = json.loads((figures / "manifest.json").read_text())
+    for name, entry in manifest.items():
+        assert name in entry["files"], name
+        for f in entry["files"]:
+            assert (figures / f).exists(), f
 
 
 def test_ci_scale_never_writes_figures(monkeypatch):

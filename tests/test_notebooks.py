@@ -18,22 +18,27 @@ def _committed_figures():
 @pytest.mark.slow
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_runs_at_ci_scale(path: Path, tmp_path, monkeypatch):
+    """The notebook runs at ci scale and, with no override set, its figures and tables land in
+    the documented scratch folder (``scratch/figures-ci``), never in ``figures/``."""
+    import datetime as dt
+
     import papermill
 
-    figures = tmp_path / "figures"
     monkeypatch.delenv("OSIL_FIGURES_DIR")  # ci scale must pick the scratch folder on its own
-    monkeypatch.setenv("OSIL_FIGURES_DIR", str(figures))
+    figures = repo_root() / "scratch" / "figures-ci"
+    start = dt.datetime.now(dt.timezone.utc).replace(microsecond=0)
     before = _committed_figures()
     papermill.execute_notebook(
         str(path), str(tmp_path / path.name), parameters={"scale": "ci"},
         cwd=str(path.parent), progress_bar=False, kernel_name="python3",
     )
     manifest = json.loads((figures / "manifest.json").read_text())
-    assert manifest, "the notebook wrote no figures or tables"
-    for entry in manifest.values():
-        assert entry["notebook"] == path.name and entry["scale"] == "ci"
-        for f in entry["files"]:
-            assert (figures / f).stat().st_size > 0, f
+    ours = {name: e for name, e in manifest.items() if e["notebook"] == path.name
+            and dt.datetime.fromisoformat(e["date"]) >= start}
+    assert ours, "the notebook wrote no figures or tables to scratch/figures-ci"
+    for name, entry in ours.items():
+        assert entry["scale"] == "ci" and name in entry["files"]
+        assert (figures / name).stat().st_size > 0, name
     assert _committed_figures() == before
 
 

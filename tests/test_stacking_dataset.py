@@ -58,8 +58,16 @@ def test_collected_demonstrations_and_resume(cfg, monkeypatch, tmp_path):
         D.get_dataset(cfg, "train", progress=False)
     shard_dir = D.dataset_path(cfg, "train").with_name("train.h5.shards")
     assert len(list(shard_dir.glob("shard_*.h5"))) == 2
-    monkeypatch.setattr(D, "_collect_shard", real)
+    redone = []
+
+    def counting(shard):
+        redone.append(shard["seed"])
+        return real(shard)
+
+    monkeypatch.setattr(D, "_collect_shard", counting)
     resumed = D.load_dataset(cfg, "train", progress=False)
+    # only the two shards that had not finished ran again (the killed one and the one after)
+    assert sorted(redone) == sorted(s["seed"] for s in D._shards(cfg, "train")[2:])
     for task in clean:
         assert len(resumed[task]) == len(clean[task])
         for a, b in zip(clean[task], resumed[task]):
@@ -89,16 +97,18 @@ def test_summaries_count_episodes():
     np.testing.assert_allclose(b[D.OUTCOME_ORDER].sum(axis=1), 100)
 
 
-def test_a_demonstrator_version_bump_moves_datasets_and_policies(monkeypatch):
-    """Changing the collection demonstrator (its version) must not reuse old demonstrations or
-    the policies trained on them; version 1 keeps the original file names."""
-    from osil.stacking import demonstrator
+def test_a_change_of_the_collecting_code_moves_datasets_and_policies(monkeypatch):
+    """The dataset key holds the version of the code that collects (osil.provenance), and the
+    policies' key holds the dataset's key: new collection code recollects and retrains instead
+    of reusing old demonstrations (tests/test_provenance.py edits the real source)."""
+    from osil import provenance
     from osil.stacking import experiment as X
 
     dcfg, pcfg = load_config("stacking_data", "ci"), load_config("stacking", "ci")
     before = D.dataset_path(dcfg, "train"), X.run_dir(pcfg)
-    assert "demonstrator_version" not in D.data_key(dcfg)
-    monkeypatch.setattr(demonstrator, "DEMONSTRATOR_VERSION", 2)
+    assert D.data_key(dcfg)["code"] == provenance.code_version("stacking_data")
+    real = provenance.code_version
+    monkeypatch.setattr(D, "code_version",
+                        lambda kind: "edited" if kind == "stacking_data" else real(kind))
     after = D.dataset_path(dcfg, "train"), X.run_dir(pcfg)
     assert after[0] != before[0] and after[1] != before[1]
-    assert D.data_key(dcfg)["demonstrator_version"] == 2

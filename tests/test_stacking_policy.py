@@ -24,7 +24,7 @@ from osil.stacking.policy import (
     make_batch_fn,
     policy_view,
 )
-from osil.train import CheckpointError, Trainer
+from osil.train import CheckpointError, Trainer, load_checkpoint
 
 SMALL = dict(D=16, heads=2, nbr_heads=2, hidden=(32, 32), action_head="continuous")
 
@@ -68,6 +68,21 @@ def test_sampler_mixes_block_counts_and_batch_is_reproducible():
     a, b = fn(np.random.default_rng(1)), fn(np.random.default_rng(1))
     assert a.obs.blocks.shape == (12, 4, 3) and a.target.shape == (12, 4)
     assert torch.equal(a.obs.blocks, b.obs.blocks) and a.seed == b.seed
+    # both tasks are in the batch: 3-block pairs padded with a zero 4th block, 4-block pairs not
+    padded = (a.obs.blocks[:, 3] == 0).all(1)  # (12,)
+    assert 0 < int(padded.sum()) < 12
+    # each pair's conditioning demonstration is of its own task: as many blocks as it has
+    real_blocks = a.demo.block_mask.sum(1)[a.demo_index]  # (12,)
+    assert torch.equal(real_blocks == 3, padded)
+    # every pair is a real step of a demonstration of that task (and its target that step's)
+    for i in range(12):
+        task = "ab_c" if bool(padded[i]) else "a_b_cd"
+        n = 3 if task == "ab_c" else 4
+        hits = [(d, t) for d in demos[task] for t in range(d.num_steps)
+                if np.array_equal(d.obs["block_rel"][t], a.obs.blocks[i, :n].numpy())]
+        assert hits, i
+        d, t = hits[0]
+        np.testing.assert_array_equal(d.extras["actions_clean"][t], a.target[i].numpy())
 
 
 def test_permuting_block_labels_keeps_the_learned_action():
@@ -135,15 +150,25 @@ def test_tiny_bc_run_lowers_the_loss():
     assert h[-3:].mean() < 0.6 * h[:2].mean(), h
 
 
-def test_checkpoint_resume_gives_the_same_next_batch_loss(tmp_path):
+def test_checkpoint_resume_continues_exactly(tmp_path):
+    """Weights, optimiser state and batch generator all come back: the steps after a resume
+    give the same losses and the same weights and optimiser state, bit for bit (the loss of the
+    first step alone would not see the optimiser state, which only acts in the update)."""
     demos = fake_tasks()
     path = tmp_path / "ckpt.pt"
     a = _trainer(net_for(demos), demos, path)
     a.fit(10, progress=False)
-    cont = a.step()
+    cont = [a.step() for _ in range(3)]
     b = _trainer(net_for(demos, seed=9), demos, path)  # other init: restored from checkpoint
     assert b.iteration == 10
-    assert b.step() == pytest.approx(cont, rel=1e-6, abs=1e-7)
+    assert [b.step() for _ in range(3)] == cont
+    for (ka, va), (kb, vb) in zip(a.model.state_dict().items(), b.model.state_dict().items()):
+        assert ka == kb and torch.equal(va, vb), ka
+    sa, sb = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
+    assert sa.keys() == sb.keys()
+    for k in sa:
+        for name in ("exp_avg", "exp_inf", "step"):
+            assert torch.equal(torch.as_tensor(sa[k][name]), torch.as_tensor(sb[k][name])), name
 
 
 def test_checkpoint_of_another_variant_is_refused(tmp_path, monkeypatch):
@@ -379,8 +404,8 @@ def test_max_stages_keeps_only_the_short_tasks(monkeypatch):
     short = X.load_data(dataclasses.replace(cfg, max_stages=1))
     assert set(short.heldout) == set(short.train) == {t for t, s in stages.items() if s == 1}
     assert set(short.split_of.values()) == {"train"}  # the ci test tasks all have 2 stages
-    with pytest.raises(ValueError, match="max_stages=0 leaves no task"):
-        X.load_data(dataclasses.replace(cfg, max_stages=0))
+    with pytest.raises(ValueError, match="max_stages must be >= 1"):
+        dataclasses.replace(cfg, max_stages=0)
 
 
 @pytest.mark.slow
@@ -522,7 +547,7 @@ def test_dagger_mixture_executes_the_labeller_with_probability_beta(real_demos):
 
 def test_with_a_weight_average_the_policy_that_acts_is_the_average(tmp_path, monkeypatch):
     """ema_decay > 0: the returned policy, the DAgger rollouts and load_policy use the averaged
-    weights, the checkpoint keeps both; 0 keeps the directory of the runs before the field."""
+    weights, the checkpoint keeps both; the decay is part of the run's key."""
     import dataclasses
 
     from osil.config import load_config
@@ -537,11 +562,11 @@ def test_with_a_weight_average_the_policy_that_acts_is_the_average(tmp_path, mon
     monkeypatch.setattr(DG, "collect_rollouts",
                         lambda net, *a, **k: rolled.append(net) or real(net, *a, **k))
     res = X.train_method(cfg, "final_state", progress=False)
-    payload = torch.load(X.checkpoint_path(cfg, "final_state", 1), weights_only=False)
+    payload = load_checkpoint(X.checkpoint_path(cfg, "final_state", 1))
     for k, v in res.net.state_dict().items():
         torch.testing.assert_close(v, payload["ema"][k], rtol=0, atol=0)
     assert any(not torch.equal(payload["ema"][k], payload["model"][k]) for k in payload["ema"])
-    r0 = torch.load(X.checkpoint_path(cfg, "final_state", 0), weights_only=False)
+    r0 = load_checkpoint(X.checkpoint_path(cfg, "final_state", 0))
     for k, v in rolled[0].state_dict().items():  # round 1 rolled out round 0's average
         torch.testing.assert_close(v, r0["ema"][k], rtol=0, atol=0)
     loaded = X.load_policy(cfg, "final_state")
@@ -566,7 +591,7 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     res = X.run(cfg, progress=False)
     r = res.rounds
     assert sorted(r["round"].unique()) == [0, 1, 2] and set(r["method"]) == {"final_state"}
-    cols = ["task", "episode", "outcome", "success"]
+    cols = ["task", "episode", "outcome", "success", "steps", "stages_completed"]
     ev = res.evaluations
     pd.testing.assert_frame_equal(
         r[r["round"] == 0][cols].reset_index(drop=True),
@@ -574,9 +599,13 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     pd.testing.assert_frame_equal(
         r[r["round"] == 2][cols].reset_index(drop=True),
         ev[ev["method"] == "final_state"][cols].reset_index(drop=True))
+    # round 1 evaluated afresh (not read back from the cache that by_round filled)
     one = X.load_policy(cfg, "final_state", X.checkpoint_path(cfg, "final_state", 1), round_=1)
-    again = X.evaluate_method(cfg, "final_state", one, X.load_data(cfg, progress=False),
-                              progress=False, episodes=1)
+    data = X.load_data(cfg, progress=False)
+    spec = EV.NetSpec.from_net(one, cfg.ensemble, X.seed_for(cfg.seed, "final_state", "ensemble"))
+    assert X.evaluation_path(cfg, "final_state", spec, 1).exists()  # of round 1's own weights
+    again = EV.evaluate(spec, data.heldout, 1, X.seed_for(cfg.seed, "evaluation"), data.split_of,
+                        batch_envs=3)
     pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
                                   again[cols].reset_index(drop=True))
     # the rounds between get round_eval_episodes_per_task episodes per task, the last round

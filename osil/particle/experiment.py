@@ -33,6 +33,7 @@ from osil.nn import set_torch_threads
 from osil.particle import models as M
 from osil.particle.demonstrator import demonstrator_actions
 from osil.particle.env import BatchedParticleReaching, check_num_landmarks
+from osil.provenance import code_version
 from osil.stats import Rate
 from osil.train import Callback, Trainer, load_checkpoint
 
@@ -47,9 +48,11 @@ def task_name(target: int) -> str:
 # ----------------------------------------------------------------------------------- data
 
 def _data_key(cfg: ParticleConfig) -> dict:
+    """What determines the demonstrations (``osil.provenance``): the data fields and the version
+    of the code that collects them."""
     return dict(
         family=FAMILY, seed=cfg.seed, demos=cfg.demos_per_task, test=cfg.test_demos_per_task,
-        steps=cfg.episode_steps, noise=cfg.noise_std,
+        steps=cfg.episode_steps, noise=cfg.noise_std, code=code_version("particle_data"),
     )
 
 
@@ -105,7 +108,7 @@ def get_datasets(cfg: ParticleConfig, num_landmarks: int) -> dict[str, Path]:
     sizes = {"train": cfg.demos_per_task, "test": cfg.test_demos_per_task}
     for split, path in paths.items():
         if path.exists():
-            DemoFile(path, family=FAMILY)  # a stale schema raises here, with the fix
+            DemoFile(path, family=FAMILY)  # a stale schema or a corrupt file raises here
             continue
         rng = np.random.default_rng(seed_for(cfg.seed, "data", split, num_landmarks))
         demos = collect(num_landmarks, sizes[split], cfg.episode_steps, cfg.noise_std, rng)
@@ -155,7 +158,8 @@ _NOT_TRAINING = ("landmarks", "architectures", "eval_episodes", "threads")
 
 
 def checkpoint_path(cfg: ParticleConfig, architecture: str, num_landmarks: int) -> Path:
-    key = config_hash({k: v for k, v in config_dict(cfg).items() if k not in _NOT_TRAINING})
+    key = config_hash({**{k: v for k, v in config_dict(cfg).items() if k not in _NOT_TRAINING},
+                       "data": _data_key(cfg), "code": code_version("particle_policy")})
     return cache_dir() / FAMILY / "checkpoints" / key / f"{architecture}_n{num_landmarks:02d}.pt"
 
 

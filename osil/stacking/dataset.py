@@ -1,7 +1,8 @@
 """Block-stacking demonstrations: collection into the project's HDF5 layout, and the scripted
 demonstrator's own success and failure breakdown (the paper's "Demo" column and Table 7).
 
-Files (``cache/stacking/<config hash>/<split>.h5``, layout of ``osil/data/hdf5.py``):
+Files (``cache/stacking/<hash of data_key>/<split>.h5``, layout of ``osil/data/hdf5.py``; the key
+holds the config and the collecting code's version, :func:`data_key`):
 
 * ``train.h5``: ``demos_per_task`` successful noisy demonstrations of every training layout
   with at most ``train_max_stages`` stages;
@@ -41,6 +42,7 @@ from osil.config import StackingDataConfig, config_dict, config_hash, seed_for
 from osil.data.collect import collect_sharded
 from osil.data.hdf5 import Demo, DemoFile
 from osil.io import cache_dir
+from osil.provenance import code_version
 from osil.stacking.layouts import Layout, train_test_split
 from osil.stacking.outcomes import Outcome
 from osil.stats import Rate
@@ -144,13 +146,11 @@ def _collect_shard(shard: dict) -> dict[str, list[Demo]]:
 
 
 def data_key(cfg: StackingDataConfig) -> dict:
-    """What identifies the demonstrations of ``cfg``: its fields (not ``workers``) and the
-    collection demonstrator's version (omitted at version 1, the original one)."""
-    from osil.stacking.demonstrator import DEMONSTRATOR_VERSION
-
+    """What determines the demonstrations of ``cfg`` (``osil.provenance``): its fields (not
+    ``workers``, which changes speed only) and the version of the code that collects them (the
+    world, the demonstrator, the collection loop, the file layout)."""
     key = {k: v for k, v in config_dict(cfg).items() if k not in ("workers",)}
-    if DEMONSTRATOR_VERSION != 1:
-        key["demonstrator_version"] = DEMONSTRATOR_VERSION
+    key["code"] = code_version("stacking_data")
     return key
 
 
@@ -186,7 +186,7 @@ def get_dataset(cfg: StackingDataConfig, split: str, progress: bool = True) -> P
     return collect_sharded(
         path, _shards(cfg, split), _collect_shard, family=FAMILY,
         env_kwargs={"options": {}}, config={**config_dict(cfg), "split": split},
-        config_hash=config_hash(config_dict(cfg)),
+        config_hash=config_hash(data_key(cfg)),
         task_attrs={task_name(lay): {"layout": str(lay), "stages": lay.num_stages,
                                      "blocks": lay.num_blocks} for lay in all_lays},
         workers=cfg.workers, progress=progress,

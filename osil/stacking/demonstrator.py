@@ -47,13 +47,6 @@ from osil.stacking import outcomes
 from osil.stacking.layouts import Layout
 from osil.stacking.task import MAX_DELTA, grasped_block
 
-# Version of the COLLECTION demonstrator (``ScriptedPolicy`` with the default ``DemoParams``):
-# bump it whenever a change alters the demonstrations it records. It is part of the key of every
-# dataset file and of every policy trained on one (``dataset.data_key``), so a bump recollects
-# instead of silently mixing old and new demonstrations. Version 1 is the demonstrator the first
-# datasets were collected with; its keys omit the field, so those files keep their names.
-DEMONSTRATOR_VERSION = 1
-
 # Collection noise (section 3.3): std of Gaussian noise on the actions in [-1, 1] (0.1 is
 # 3 mm of mocap motion per step).  Measured (benchmarks/stacking_env.py --success 25):
 # 25/25 successes at every stage count 1..8 with 0.1, like without noise; at 0.2 the

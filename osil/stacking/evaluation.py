@@ -2,7 +2,12 @@
 
 * Episodes: per task, ``episodes_per_task`` configurations, episode ``e`` conditioned on held-out
   demonstration ``e mod n`` of the task and started from a placement seeded by
-  ``seed_for(seed, task, e, start_stage)`` (so results do not depend on workers or batching).
+  ``seed_for(seed, task, e, start_stage)``. Everything random in an episode derives from that
+  episode seed alone: the placement, a learned policy's temporal-dropout downsamplings of its
+  demonstration (``seed_for(ensemble seed, "episode", episode seed)``), the demonstrator's noise,
+  DAgger's expert mixing. So the number of workers and ``batch_envs`` change speed, never the
+  episodes (tested; a learned policy's actions agree to float rounding across lockstep batch
+  compositions, which the greedy discrete head's argmax absorbs).
 * Lockstep: a worker keeps up to ``batch_envs`` environments running at once and asks its policy
   for the actions of all of them in ONE call (for a learned policy one network forward); a
   finished environment is refilled with the next episode. Environments are reused per layout
@@ -102,8 +107,12 @@ class _NetActor(_Actor):
     def __init__(self, spec: NetSpec, episodes: list[dict]):
         from osil.stacking.policy import LearnedPolicy
 
+        # each episode's downsamplings from (spec seed, episode seed) alone: the same whatever
+        # chunk, worker or lockstep batch the episode lands in
         self.policy = LearnedPolicy(spec.build(), [ep["demo"] for ep in episodes],
-                                    copies=spec.copies, seed=spec.seed)
+                                    copies=spec.copies,
+                                    seeds=[seed_for(spec.seed, "episode", int(ep["seed"]))
+                                           for ep in episodes])
 
     def act(self, slots, episodes, observations):
         return self.policy.act(observations, episodes)
@@ -400,17 +409,17 @@ class StagewiseCallback(Callback):
     """Every ``every`` epochs, stage-wise success (B.5) on training tasks and demonstrations,
     added to the epoch's row as ``stage{s}_success`` and ``stagewise_success`` (all stages).
 
-    ``on_rollouts(rows)``, if given, receives the recorded episodes (DAgger uses them: the
-    paper annotates these trajectories and adds them to the training set).
+    The episodes are evaluated only: DAgger's states come from whole-episode rollouts
+    (:mod:`osil.stacking.dagger`), not from these stage-wise trajectories as in the paper's B.5
+    (a documented deviation).
     """
 
     def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], every: int,
                  episodes_per_stage: int, seed: int, *, copies: int = 10, workers: int = 1,
-                 batch_envs: int = 16, max_stage: int | None = None, on_rollouts=None):
+                 batch_envs: int = 16, max_stage: int | None = None):
         self.demos, self.every, self.episodes = demos, max(1, every), episodes_per_stage
         self.seed, self.copies, self.workers = seed, copies, workers
         self.batch_envs, self.max_stage = batch_envs, max_stage
-        self.on_rollouts = on_rollouts
 
     def on_epoch_end(self, trainer, row: dict) -> None:
         if row["epoch"] % self.every:
@@ -420,14 +429,12 @@ class StagewiseCallback(Callback):
         df = evaluate_stagewise(spec, self.demos, self.episodes,
                                 seed_for(self.seed, "stagewise", row["epoch"]),
                                 workers=self.workers, batch_envs=self.batch_envs,
-                                max_stage=self.max_stage, record=self.on_rollouts is not None)
+                                max_stage=self.max_stage)
         trainer.model.train()
         for stage, g in df.groupby("stage"):
             row[f"stage{stage}_success"] = float(g["success"].mean())
             row[f"stage{stage}_episodes"] = len(g)
         row["stagewise_success"] = float(df["success"].mean())
-        if self.on_rollouts is not None:
-            self.on_rollouts(df.to_dict("records"))
 
 
 def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:

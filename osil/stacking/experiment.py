@@ -13,19 +13,23 @@ Every DAgger variant starts from BC pre-training with its own conditioning (``ro
 and ``dagger`` share it), then runs ``dagger_rounds`` rounds. ``train_workers > 1`` trains the
 methods in that many processes side by side (one BC pre-training stays in one process).
 
-Caching: checkpoints live in ``cache_dir()/stacking/policies/<hash>/`` where the hash covers the
-training-relevant config fields and the data config; ``<conditioning>_<head>_round0.pt`` (BC) and
+Caching (the rule of :mod:`osil.provenance`): a run's files live in
+``cache_dir()/stacking/policies/<hash>/`` where the hash (:func:`run_key`) covers the
+training-relevant config fields, the data's key (its config and code version) and the version of
+the learning code; ``<conditioning>_<head>_round0.pt`` (BC) and
 ``<conditioning>_<head>_round<r>_lab<hash>.pt`` (DAgger round r >= 1; the hash is that of the
 labeller and ``dagger_beta``, :func:`labeller_tag`) are :class:`osil.train.Trainer` checkpoints
-(resume exactly), ``<...>_round<r>_lab<hash>_rollouts.pkl`` the labelled DAgger rollouts of
-round r. Evaluation results are cached beside them. A checkpoint of another architecture or
+(resume exactly; their history holds the stage-wise points), ``<...>_round<r>_lab<hash>_by<digest>
+_rollouts.pkl`` the labelled DAgger rollouts of round r, named by the digest of the weights that
+rolled out (:func:`rollouts_path`), and ``eval_<method>_<hash>.pkl`` an evaluation, keyed by the
+weights' digest, the ensemble and the episode count (:func:`evaluation_path`). Pickles and
+checkpoints carry a digest checked on load (``osil.io``). A checkpoint of another architecture or
 variant is refused with :class:`osil.train.CheckpointError`.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import pickle
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,13 +37,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from osil import reference
 from osil.config import StackingConfig, config_dict, config_hash, load_config
-from osil.io import atomic_write_bytes, cache_dir
+from osil.io import cache_dir, load_pickle, save_pickle
 from osil.nn import set_torch_threads
+from osil.provenance import code_version, state_digest
 from osil.stacking import dagger as DG
 from osil.stacking import evaluation as EV
 from osil.stacking.dataset import data_key, layouts_for, load_dataset, seed_for, task_name
+from osil.stacking.methods import METHODS, PRETTY
 from osil.stacking.network import StackingNetConfig, StackingPolicyNet
 from osil.stacking.policy import (
     DEMO_EXTRAS,
@@ -53,23 +58,6 @@ from osil.stacking.policy import (
 from osil.train import Trainer, load_checkpoint
 
 FAMILY = "stacking"
-METHODS = {
-    "bc": {"conditioning": "full", "dagger": False},
-    "dagger": {"conditioning": "full", "dagger": True},
-    "snapshot": {"conditioning": "snapshot", "dagger": True},
-    "final_state": {"conditioning": "final_state", "dagger": True},
-    "bc_discrete": {"conditioning": "full", "dagger": False, "action_head": "discrete"},
-    "dagger_discrete": {"conditioning": "full", "dagger": True, "action_head": "discrete"},
-    "bc_continuous": {"conditioning": "full", "dagger": False, "action_head": "continuous"},
-    "dagger_continuous": {"conditioning": "full", "dagger": True, "action_head": "continuous"},
-    "snapshot_bc": {"conditioning": "snapshot", "dagger": False},
-    "final_state_bc": {"conditioning": "final_state", "dagger": False},
-}
-PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot",
-          "final_state": "Final state", "bc_discrete": "BC (CE head)",
-          "dagger_discrete": "DAGGER (CE head)", "bc_continuous": "BC (l2 head)",
-          "dagger_continuous": "DAGGER (l2 head)",
-          "snapshot_bc": "Snapshot (BC)", "final_state_bc": "Final state (BC)"}
 _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
                  "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
                  "dagger_iterations", "iterations_per_epoch", "stagewise_every_epochs",
@@ -126,13 +114,16 @@ def net_config(cfg: StackingConfig, method: str) -> StackingNetConfig:
     )
 
 
-def run_dir(cfg: StackingConfig) -> Path:
+def run_key(cfg: StackingConfig) -> dict:
+    """What determines a run's checkpoints, rollouts and evaluations (``osil.provenance``): the
+    training fields, the data's key (its config and code) and the learning code's version."""
     dcfg = load_config("stacking_data", cfg.data_scale)
-    key = {"train": {k: config_dict(cfg)[k] for k in _TRAIN_FIELDS},
-           "data": data_key(dcfg)}
-    if cfg.ema_decay:  # only when on: the runs from before the field keep their directory
-        key["train"]["ema_decay"] = cfg.ema_decay
-    path = cache_dir() / FAMILY / "policies" / config_hash(key)
+    return {"train": {k: config_dict(cfg)[k] for k in (*_TRAIN_FIELDS, "ema_decay")},
+            "data": data_key(dcfg), "code": code_version("stacking_policy")}
+
+
+def run_dir(cfg: StackingConfig) -> Path:
+    path = cache_dir() / FAMILY / "policies" / config_hash(run_key(cfg))
     path.mkdir(parents=True, exist_ok=True)
     return path
 
@@ -170,6 +161,25 @@ def checkpoint_path(cfg: StackingConfig, method: str, round_: int) -> Path:
     return run_dir(cfg) / f"{_round_stem(cfg, method, round_)}.pt"
 
 
+def rollouts_path(cfg: StackingConfig, method: str, round_: int, policy) -> Path:
+    """Round ``round_``'s labelled rollouts, named by the weights that rolled out
+    (:func:`osil.provenance.state_digest` of ``policy``, the previous round's acting network)."""
+    digest = state_digest(policy)[:12]
+    return run_dir(cfg) / f"{_round_stem(cfg, method, round_)}_by{digest}_rollouts.pkl"
+
+
+def evaluation_path(cfg: StackingConfig, method: str, spec, episodes: int) -> Path:
+    """The cached evaluation of ``spec`` (a :class:`~osil.stacking.evaluation.NetSpec`: its
+    weights' digest, ensemble size and seed; or a scripted spec) on ``episodes`` episodes per
+    task, in :func:`run_dir` (whose key holds the data and the code)."""
+    key = {"method": method, "episodes": episodes, "seed": cfg.seed}
+    if isinstance(spec, EV.NetSpec):
+        key.update(weights=state_digest(spec.state), copies=spec.copies, ensemble_seed=spec.seed)
+    else:
+        key["spec"] = repr(spec)
+    return run_dir(cfg) / f"eval_{method}_{config_hash(key)}.pkl"
+
+
 def rounds_of(cfg: StackingConfig, method: str) -> int:
     return cfg.dagger_rounds if METHODS[method]["dagger"] else 0
 
@@ -181,11 +191,6 @@ class TrainResult:
     history: pd.DataFrame  # all rounds, ``iteration`` cumulative, column ``round``
     dagger_rows: list = field(default_factory=list)  # rollout outcomes per round
     train_seconds: float = 0.0
-
-
-def _load_pickle(path: Path):
-    with open(path, "rb") as f:
-        return pickle.load(f)
 
 
 def train_method(
@@ -207,15 +212,15 @@ def train_method(
     net = policy = None  # the network being trained; the one acting (its average with EMA)
     for r in range(rounds_of(cfg, method) + 1):
         if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
-            rpath = run_dir(cfg) / f"{_round_stem(cfg, method, r)}_rollouts.pkl"
+            rpath = rollouts_path(cfg, method, r, policy)
             if rpath.exists():
-                new, rows = _load_pickle(rpath)
+                new, rows = load_pickle(rpath)
             else:
                 new, rows = DG.collect_rollouts(
                     policy, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
                     bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
                     batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r)
-                atomic_write_bytes(rpath, pickle.dumps((new, rows)))
+                save_pickle(rpath, (new, rows))
             extra = DG.aggregate(extra, policy_view(new))  # the file keeps every observation
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
         sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra)
@@ -268,9 +273,9 @@ def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None
 
 def _cached(path: Path, fn):
     if path.exists():
-        return pd.read_pickle(path)
+        return load_pickle(path)
     df = fn()
-    atomic_write_bytes(path, pickle.dumps(df))
+    save_pickle(path, df)
     return df
 
 
@@ -282,9 +287,7 @@ def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
     episode."""
     episodes = episodes or cfg.eval_episodes_per_task
     spec = EV.NetSpec.from_net(net, cfg.ensemble, seed_for(cfg.seed, method, "ensemble"))
-    key = config_hash({"method": method, "episodes": episodes,
-                       "state": float(sum(v.double().sum() for v in spec.state.values()))})
-    return _cached(run_dir(cfg) / f"eval_{method}_{key}.pkl", lambda: EV.evaluate(
+    return _cached(evaluation_path(cfg, method, spec, episodes), lambda: EV.evaluate(
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
         progress=progress).assign(method=method))
@@ -294,8 +297,8 @@ def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
                   ) -> pd.DataFrame:
     """The scripted demonstrator (with the data's injected noise) on the same episodes."""
     spec = EV.ScriptedSpec(data.data_config.noise_std)
-    key = config_hash({"method": "demo", "episodes": cfg.eval_episodes_per_task})
-    return _cached(run_dir(cfg) / f"eval_demo_{key}.pkl", lambda: EV.evaluate(
+    return _cached(evaluation_path(cfg, "demo", spec, cfg.eval_episodes_per_task),
+                   lambda: EV.evaluate(
         spec, data.heldout, cfg.eval_episodes_per_task, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
         progress=progress).assign(method="demo"))
@@ -466,207 +469,23 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
     return Results(evals, trained, rounds)
 
 
-# ------------------------------------------------------------------------------ workload
-
-def _stagewise_points(cfg: StackingConfig, iterations: int) -> int:
-    """Stage-wise evaluation points in one ``Trainer.fit(iterations)`` (a history row at every
-    epoch end and at the last iteration; a point where the row's epoch is a multiple)."""
-    if not cfg.stagewise_every_epochs or iterations <= 0:
-        return 0
-    ipe, every = cfg.iterations_per_epoch, max(1, cfg.stagewise_every_epochs)
-    ends = list(range(ipe, iterations + 1, ipe))
-    if not ends or ends[-1] != iterations:
-        ends.append(iterations)
-    return sum((it // ipe) % every == 0 for it in ends)
+# The reports (workload, tables, figures) live in osil.stacking.report, outside the code version of
+# the policies' cache key; they stay reachable here.
+_REPORT = ("workload", "success_by_stages", "rates_long", "beside_paper", "head_comparison",
+           "breakdown_beside_paper", "plot_success_by_stages", "plot_stagewise_curves")
 
 
-def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.DataFrame:
-    """What :func:`run` does for ``cfg`` with no policy cached (the datasets are notebook 01's:
-    ``load_data`` collects them if missing), counted from the config and the
-    task set without loading data: one row per (phase, item) with ``count`` and ``unit``, and
-    for episodes ``max_steps``, the control steps at the time limits (an episode ends earlier on
-    success or, for full episodes, on a final failure).
+def __getattr__(name):
+    if name in _REPORT:
+        from osil.stacking import report
 
-    Phases: ``training`` (per training run ``<conditioning>_<head>``: iterations and
-    observation-action samples, BC and every DAgger round), ``dagger rollouts`` (full episodes
-    rolled out and labelled), ``stage-wise`` (one-stage episodes of the Figure 7 points),
-    ``evaluation`` (full episodes per method, and ``demo``), ``earlier rounds`` (full episodes
-    of the by-round evaluations).
-    """
-    from osil.stacking.task import STEPS_PER_STAGE
-
-    methods = resolve_methods(cfg, methods or cfg.methods)
-    lays = task_layouts(cfg)
-    train = lays["train"]
-    heldout = train + lays["test"]
-    train_stages = sum(len(lay.stages) for lay in train)  # (task, stage start) pairs
-    heldout_stages = sum(len(lay.stages) for lay in heldout)
-
-    def full(n_per_task: int, tasks_stages: int, n_tasks: int) -> tuple:
-        return n_per_task * n_tasks, "episodes", n_per_task * tasks_stages * STEPS_PER_STAGE
-
-    rows = [("evaluation", "demo",
-             *full(cfg.eval_episodes_per_task, heldout_stages, len(heldout)))]
-    runs: dict[str, int] = {}
-    for m in methods:  # a run's rounds: the most of the methods that share it
-        runs[_stem(cfg, m)] = max(runs.get(_stem(cfg, m), 0), rounds_of(cfg, m))
-    for stem, rounds in runs.items():
-        its = [cfg.bc_iterations] + [cfg.dagger_iterations] * rounds  # per round
-        total = sum(its)
-        one_stage = sum(_stagewise_points(cfg, n) for n in its) * train_stages \
-            * cfg.stagewise_episodes
-        rows += [("training", stem, total, "iterations", None),
-                 ("training", stem, total * cfg.batch_tasks * cfg.pairs_per_demo, "samples",
-                  None),
-                 ("dagger rollouts", stem,
-                  *full(rounds * cfg.dagger_episodes_per_task, train_stages, len(train))),
-                 ("stage-wise", stem, one_stage, "one-stage episodes",
-                  one_stage * STEPS_PER_STAGE)]
-    n_round = cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task
-    for m in methods:
-        rows.append(("evaluation", m,
-                     *full(cfg.eval_episodes_per_task, heldout_stages, len(heldout))))
-        if cfg.eval_dagger_rounds and rounds_of(cfg, m) > 1:
-            rows.append(("earlier rounds", m,
-                         *full((rounds_of(cfg, m) - 1) * n_round, heldout_stages, len(heldout))))
-    out = pd.DataFrame(rows, columns=["phase", "item", "count", "unit", "max_steps"])
-    out["max_steps"] = out["max_steps"].astype("Int64")
-    return out
-
-
-# ------------------------------------------------------------------------------ tables
-
-def success_by_stages(evals: pd.DataFrame, split: str) -> pd.DataFrame:
-    """Success (%) per number of stages (rows) and method (columns) for ``split``."""
-    df = evals[evals["split"] == split]
-    if df.empty:
-        return pd.DataFrame()
-    t = EV.success_table(df, by=("stages", "method"))
-    return (100 * t["success"]).unstack("method")
-
-
-def rates_long(evals: pd.DataFrame) -> pd.DataFrame:
-    """split x stages x method: success, 95% interval, episodes."""
-    return EV.success_table(evals, by=("split", "stages", "method")).reset_index()
-
-
-def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
-    """Our success (%) with its 95% Wilson interval (``lo``/``hi``, %) and episode count beside
-    the paper's (Table 3: train, Table 4: test)."""
-    paper = reference.TABLE_3 if split == "train" else reference.TABLE_4
-    t = EV.success_table(evals[evals["split"] == split], by=("stages", "method"))
-    cols = {}
-    ours_methods = set(t.index.get_level_values("method"))
-    order = [m for m in [*PRETTY] if m in set(evals["method"])]
-    for m in order:
-        if m in ours_methods:
-            sub = t.xs(m, level="method")
-            cols[f"{m} ours"] = 100 * sub["success"]
-            cols[f"{m} lo"] = 100 * sub["ci_low"]
-            cols[f"{m} hi"] = 100 * sub["ci_high"]
-            cols[f"{m} n"] = sub["episodes"]
-        if m in paper.columns:
-            cols[f"{m} paper"] = paper[m]
-    out = pd.DataFrame(cols).rename_axis("stages")
-    ours = sorted(set(t.index.get_level_values("stages")))
-    return out.loc[[s for s in out.index if s in ours]]  # the stage counts we evaluated
-
-
-def head_comparison(cfg: StackingConfig, evals: pd.DataFrame) -> pd.DataFrame:
-    """BC and DAGGER on the full demonstration with each action head: success, 95% interval,
-    episodes per split, stages, ``algorithm`` (BC / DAGGER) and ``head`` (``l2`` / ``CE``), from
-    whichever full-demonstration methods ``evals`` holds (``bc`` and ``bc_discrete`` are one
-    policy when ``action_head`` is ``discrete``: it appears once)."""
-    parts, seen = [], set()
-    for m in evals["method"].unique():
-        if m not in METHODS or METHODS[m]["conditioning"] != "full":
-            continue
-        key = ("DAGGER" if METHODS[m]["dagger"] else "BC",
-               {"continuous": "l2", "discrete": "CE"}[net_config(cfg, m).action_head])
-        if key not in seen:
-            seen.add(key)
-            parts.append(evals[evals["method"] == m].assign(algorithm=key[0], head=key[1]))
-    if not parts:
-        return pd.DataFrame()
-    return EV.success_table(pd.concat(parts, ignore_index=True),
-                            by=("split", "stages", "algorithm", "head"))
-
-
-def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
-    """Outcome classes (%) by stages for ``method`` beside the paper's Tables 7-11."""
-    ours = EV.outcome_breakdown(evals[evals["method"] == method])
-    ours = ours.rename(columns={c: f"{c} ours" for c in ours.columns if c != "episodes"})
-    if method not in reference.BREAKDOWN_TABLES:  # our extra variants have no paper table
-        return ours
-    paper = reference.BREAKDOWN_TABLES[method]
-    return ours.join(paper.add_suffix(" paper"), how="left")
+        return getattr(report, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 __all__ = [
-    "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "beside_paper",
-    "breakdown_beside_paper", "by_round", "checkpoint_path", "evaluate_demo",
-    "evaluate_earlier_rounds", "evaluate_method", "head_comparison",
-    "load_data", "load_policy", "model_meta", "net_config", "rates_long", "run", "run_dir",
-    "success_by_stages", "task_layouts", "train_method", "training_groups", "workload",
+    "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "by_round",
+    "checkpoint_path", "evaluate_demo", "evaluate_earlier_rounds", "evaluate_method",
+    "evaluation_path", "load_data", "load_policy", "model_meta", "net_config", "rollouts_path",
+    "run", "run_dir", "run_key", "task_layouts", "train_method", "training_groups", *_REPORT,
 ]
-
-
-# ------------------------------------------------------------------------------ figures
-
-def plot_success_by_stages(evals: pd.DataFrame, split: str, ax=None, paper: bool = True,
-                           legend: bool = True):
-    """Figure 3 (a)/(b): success by number of stages, one bar per method (Demo first), with
-    95% intervals; the paper's values as black ticks when ``paper``; ``legend`` to the right of
-    the axes (pass False on all but one panel of a row)."""
-    import matplotlib.pyplot as plt
-
-    from osil.plotting import interval_errorbars
-
-    ax = ax or plt.subplots(figsize=(7, 3.5))[1]
-    t = rates_long(evals)
-    t = t[t["split"] == split]
-    order = [m for m in PRETTY if m in set(t["method"])]
-    stages = sorted(t["stages"].unique())
-    ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
-    width = 0.8 / max(1, len(order))
-    for i, m in enumerate(order):
-        sub = t[t["method"] == m].set_index("stages").reindex(stages)
-        x = np.arange(len(stages)) + (i - (len(order) - 1) / 2) * width
-        y = 100 * sub["success"].to_numpy()
-        err = interval_errorbars(sub["success"], sub["ci_low"], sub["ci_high"])
-        ax.bar(x, y, width, yerr=err, capsize=2, label=PRETTY[m],
-               color=plt.cm.viridis(i / max(1, len(order) - 1)))
-        if paper and m in ref.columns:
-            py = [ref[m].get(s, np.nan) for s in stages]
-            ax.scatter(x, py, marker="_", color="k", s=80, zorder=3,
-                       label="paper" if i == 0 else None)
-    ax.set_xticks(np.arange(len(stages)), [str(s) for s in stages])
-    ax.set_xlabel("number of stages")
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 105)
-    ax.set_title(f"{'training' if split == 'train' else 'test'} tasks")
-    if legend:  # outside the axes: bars reach 100% at every stage count, no corner is free
-        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
-    return ax
-
-
-def plot_stagewise_curves(trained: dict, axes=None):
-    """Figure 7: stage-wise success (appendix B.5) against training iterations, one panel per
-    method, one line per stage."""
-    import matplotlib.pyplot as plt
-
-    methods = list(trained)
-    if axes is None:
-        _, axes = plt.subplots(1, len(methods), figsize=(3.2 * len(methods), 2.8),
-                               squeeze=False, sharey=True)
-        axes = axes[0]
-    for ax, m in zip(axes, methods):
-        curves = EV.stagewise_curves(trained[m].history)
-        for stage, g in curves.groupby("stage"):
-            ax.plot(g["iteration"], 100 * g["success"], marker="o", ms=3, label=f"stage {stage}")
-        ax.set_title(PRETTY[m])
-        ax.set_xlabel("iteration")
-        ax.set_ylim(-5, 105)
-        ax.legend(fontsize=7)
-    axes[0].set_ylabel("stage success (%)")
-    return axes

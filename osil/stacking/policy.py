@@ -27,6 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from osil.config import seed_for
 from osil.data.hdf5 import Demo as StoredDemo
 from osil.data.sampler import PairedBatch, PairedSampler
 from osil.stacking import network as N
@@ -184,6 +185,37 @@ def loss_fn(model: N.StackingPolicyNet, batch: TrainBatch) -> torch.Tensor:
 
 # ------------------------------------------------------------------------------ acting
 
+@torch.no_grad()
+def embed_each(net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int,
+               seeds: Sequence[int], device=None) -> N.DemoEmbedding:
+    """The demonstration embeddings of ``demos``, each computed on its own (unpadded) with its
+    ``copies`` downsamplings drawn from a generator seeded by its own seed, then stacked
+    copy-major (row ``k*B + b``) and padded to the most frames and blocks among them.
+
+    One demonstration's embedding therefore depends on that demonstration and its seed alone,
+    never on which other episodes share a worker or a lockstep batch: an evaluation gives the
+    same episodes whatever its number of workers or ``batch_envs``.
+    """
+    parts = []
+    for d, s in zip(demos, seeds):
+        demo, ends = collate_demos([d], device=device)
+        g = torch.Generator().manual_seed(int(s))  # CPU generator: device-independent frames
+        parts.append(net.embed_demo(demo, generator=g, copies=copies, stage_ends=ends))
+    K, B = parts[0].copies, len(parts)
+    T = max(p.h.shape[1] for p in parts)
+    n = max(p.h.shape[2] for p in parts)
+    h = parts[0].h.new_zeros((K * B, T, n, parts[0].h.shape[3]))  # (K*B, T', N, D)
+    time_mask = torch.zeros((K * B, T), dtype=torch.bool, device=h.device)  # (K*B, T')
+    block_mask = torch.zeros((K * B, n), dtype=torch.bool, device=h.device)  # (K*B, N)
+    for b, p in enumerate(parts):
+        t, k = p.h.shape[1:3]
+        rows = torch.arange(K, device=h.device) * B + b  # (K,) this demonstration's rows
+        h[rows, :t, :k] = p.h
+        time_mask[rows, :t] = p.time_mask
+        block_mask[rows, :k] = p.block_mask
+    return N.DemoEmbedding(h, time_mask, block_mask, K)
+
+
 class LearnedPolicy:
     """Greedy policy of a trained network, conditioned on one demonstration per environment.
 
@@ -191,25 +223,28 @@ class LearnedPolicy:
         net: the trained :class:`~osil.stacking.network.StackingPolicyNet` (put in eval mode).
         demos: the conditioning demonstrations (one per environment slot).
         copies: ensemble size K for temporal dropout ("full" conditioning; 1 otherwise).
-        seed: seeds the K downsamplings.
+        seed: seeds the K downsamplings of slot i with ``seed_for(seed, "slot", i)``, unless
+            ``seeds`` gives each slot's seed (the evaluation passes one per episode).
 
     :meth:`act` takes the observations of any subset of the slots and returns their actions
-    from ONE forward pass; the demonstration embeddings are computed once, here. The embeddings
-    of all slots are padded to the longest demonstration and the most blocks among them; each
+    from ONE forward pass; the demonstration embeddings are computed once, here, each on its own
+    (:func:`embed_each`), then padded to the longest demonstration and the most blocks; each
     :meth:`act` reads only the frames and blocks that its slots' demonstrations use (padding
     carries weight 0, so the actions are those of the padded pass, up to float rounding): an
     evaluation mixes 2- and 10-block tasks and 1- and 2-stage demonstrations.
     """
 
     def __init__(self, net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int = 10,
-                 seed: int = 0):
+                 seed: int = 0, seeds: Sequence[int] | None = None):
         self.net = net.eval()
         self.device = next(net.parameters()).device
-        demo, ends = collate_demos(demos, device=self.device)
-        self.num_blocks = demo.blocks.shape[2]
-        g = torch.Generator().manual_seed(int(seed))
-        with torch.no_grad():
-            self.embedding = net.embed_demo(demo, generator=g, copies=copies, stage_ends=ends)
+        if seeds is None:
+            seeds = [seed_for(seed, "slot", i) for i in range(len(demos))]
+        if len(seeds) != len(demos):
+            raise ValueError(f"{len(seeds)} seeds for {len(demos)} demonstrations: pass one "
+                             "seed per demonstration slot")
+        self.embedding = embed_each(net, demos, copies, seeds, self.device)
+        self.num_blocks = self.embedding.h.shape[2]
         e = self.embedding
         # per embedding row: 1 + the last real frame / block (what a slot's pass must keep)
         self._frames = _extent(e.time_mask)  # (K*B,)
@@ -268,5 +303,6 @@ def build_net(config: N.StackingNetConfig, demos: Mapping[str, Sequence[StoredDe
 
 __all__ = [
     "DEMO_EXTRAS", "DEMO_OBS_KEYS", "LearnedPolicy", "PairSampler", "TrainBatch", "build_net",
+    "embed_each",
     "collate_demos", "collate_obs", "loss_fn", "make_batch_fn", "policy_view", "to_train_batch",
 ]

@@ -1,0 +1,196 @@
+"""Cache keys cover everything that determines a result (osil.provenance), and episodes are the
+same whatever the number of workers or the lockstep batch size."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from osil.config import load_config
+from osil.provenance import code_version, source_fingerprint, state_digest
+from osil.stacking import dataset as D
+from osil.stacking import evaluation as EV
+from osil.stacking import experiment as X
+
+REPO = Path(__file__).resolve().parent.parent
+
+# Prints every cache location of the ci configs, as JSON, from whichever osil is importable.
+_PATHS_SCRIPT = """
+import json, torch
+from osil.config import load_config
+from osil.particle import experiment as P
+from osil.stacking import dataset as D, evaluation as EV, experiment as X
+dcfg, cfg = load_config("stacking_data", "ci"), load_config("stacking", "ci")
+pcfg = load_config("particle", "ci")
+net = torch.nn.Linear(2, 2)
+torch.nn.init.constant_(net.weight, 0.5); torch.nn.init.constant_(net.bias, 0.25)
+spec = EV.NetSpec(None, {k: v.detach() for k, v in net.state_dict().items()}, 2, 0)
+print(json.dumps({
+    "dataset": str(D.dataset_path(dcfg, "train")),
+    "checkpoint": str(X.checkpoint_path(cfg, "dagger", 1)),
+    "rollouts": str(X.rollouts_path(cfg, "dagger", 1, net)),
+    "evaluation": str(X.evaluation_path(cfg, "bc", spec, 2)),
+    "demo evaluation": str(X.evaluation_path(cfg, "demo", EV.ScriptedSpec(0.1), 2)),
+    "particle data": str(P.dataset_paths(pcfg, 2)["train"]),
+    "particle checkpoint": str(P.checkpoint_path(pcfg, "plain_lstm", 2)),
+}))
+"""
+
+
+def _cache_paths(package_root: Path, cache: Path) -> dict[str, str]:
+    env = {**os.environ, "PYTHONPATH": str(package_root), "OSIL_CACHE_DIR": str(cache),
+           "MUJOCO_GL": "egl"}
+    out = subprocess.run([sys.executable, "-c", _PATHS_SCRIPT], env=env, cwd=package_root,
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _copy_with(tmp: Path, name: str, rel: str, edit) -> Path:
+    root = tmp / name
+    shutil.copytree(REPO / "osil", root / "osil",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    path = root / "osil" / rel
+    text = path.read_text()
+    new = edit(text)
+    assert new != text, "the edit did not apply"
+    path.write_text(new)
+    return root
+
+
+@pytest.mark.slow
+def test_an_edited_tolerance_or_time_limit_moves_every_cache_and_a_comment_moves_none(tmp_path):
+    """Editing what decides success (a tolerance of the outcome classes) or the episode length
+    (steps per stage) gives every cached artefact a new key, so nothing made before is reused;
+    editing only a comment or docstring keeps every key."""
+    cache = tmp_path / "cache"
+    base = _cache_paths(_copy_with(tmp_path, "base", "stacking/outcomes.py",
+                                   lambda s: s + "\n"), cache)
+    tolerance = _cache_paths(_copy_with(
+        tmp_path, "tol", "stacking/outcomes.py",
+        lambda s: re.sub(r"^Z_TOL_FRACTION = .*$", "Z_TOL_FRACTION = 0.25", s, flags=re.M)),
+        cache)
+    steps = _cache_paths(_copy_with(
+        tmp_path, "steps", "stacking/task.py",
+        lambda s: re.sub(r"^STEPS_PER_STAGE = .*$", "STEPS_PER_STAGE = 100", s, flags=re.M)),
+        cache)
+    runner = _cache_paths(_copy_with(
+        tmp_path, "runner", "stacking/evaluation.py",
+        lambda s: s.replace("_MIX_STREAM = 7", "_MIX_STREAM = 8")), cache)
+    comment = _cache_paths(_copy_with(
+        tmp_path, "comment", "stacking/outcomes.py",
+        lambda s: s.replace('"""', '"""Edited docstring. ', 1) + "\n# a new comment\n"), cache)
+    stacking = ("dataset", "checkpoint", "rollouts", "evaluation", "demo evaluation")
+    for what in stacking:
+        assert tolerance[what] != base[what], what
+        assert steps[what] != base[what], what
+    # the evaluation runner makes no demonstration: the datasets keep their key
+    assert runner["dataset"] == base["dataset"]
+    for what in ("checkpoint", "rollouts", "evaluation", "demo evaluation"):
+        assert runner[what] != base[what], what
+    assert comment == base
+    # the particle family does not read the stacking code
+    assert tolerance["particle data"] == base["particle data"]
+    assert tolerance["particle checkpoint"] == base["particle checkpoint"]
+
+
+def test_source_fingerprint_ignores_comments_docstrings_and_layout():
+    a = 'def f(x):\n    """Doc."""\n    return x + 1  # add one\n'
+    b = "def f(x):\n\n    # another comment\n    return (x +\n            1)\n"
+    c = "def f(x):\n    return x + 2\n"
+    assert source_fingerprint(a) == source_fingerprint(b)
+    assert source_fingerprint(a) != source_fingerprint(c)
+
+
+def test_code_versions_exist_for_every_kind_and_differ():
+    from osil.provenance import CODE
+
+    versions = {kind: code_version(kind) for kind in CODE}
+    assert len(set(versions.values())) == len(versions)
+
+
+def test_weights_with_the_same_sum_have_different_digests_and_evaluations():
+    """The evaluation key holds a content hash of the weights: a float sum (what it held
+    before) is the same for a permutation of the same values."""
+    cfg = load_config("stacking", "ci")
+    w = torch.arange(6, dtype=torch.float32).reshape(2, 3)
+    a = {"w": w}
+    b = {"w": w.flip(1)}
+    assert float(a["w"].sum()) == float(b["w"].sum())
+    assert state_digest(a) != state_digest(b)
+    assert state_digest(a) == state_digest({"w": w.clone()})
+    spec_a, spec_b = EV.NetSpec(None, a, 2, 0), EV.NetSpec(None, b, 2, 0)
+    assert X.evaluation_path(cfg, "bc", spec_a, 2) != X.evaluation_path(cfg, "bc", spec_b, 2)
+    assert X.evaluation_path(cfg, "bc", spec_a, 2) != X.evaluation_path(cfg, "bc", spec_a, 3)
+    other_seed = EV.NetSpec(None, a, 2, 1)
+    assert X.evaluation_path(cfg, "bc", spec_a, 2) != X.evaluation_path(cfg, "bc", other_seed, 2)
+    nets = [torch.nn.Linear(2, 2) for _ in range(2)]
+    assert X.rollouts_path(cfg, "dagger", 1, nets[0]) != X.rollouts_path(cfg, "dagger", 1, nets[1])
+
+
+def test_speed_settings_are_in_no_key():
+    """Workers and lockstep batch size change speed only (see the test below), so they share
+    every cache; the data config's workers likewise."""
+    import dataclasses
+
+    cfg = load_config("stacking", "ci")
+    fast = dataclasses.replace(cfg, eval_workers=4, batch_envs=3, torch_threads=2)
+    assert X.run_dir(cfg) == X.run_dir(fast)
+    dcfg = load_config("stacking_data", "ci")
+    assert D.dataset_path(dcfg, "train") == D.dataset_path(
+        dataclasses.replace(dcfg, workers=7), "train")
+
+
+# ------------------------------------------------------------------ workers and lockstep batches
+
+def _layout_demos(layout: str, n: int) -> list:
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    out = []
+    for seed in range(n):
+        env = load(layout, seed=seed)
+        rng = np.random.default_rng(seed)
+        ep = run_episode(env, ScriptedPolicy.for_env(env, noise_std=0.0, rng=rng), rng)
+        out.append(D.episode_to_demo(ep, (21, 21, 21, 2), {"seed": seed}, clean=ep["actions"]))
+    return out
+
+
+@pytest.mark.slow
+def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch():
+    """DAgger rollouts (temporal dropout, expert mixing, placements) of a policy whose episodes
+    end both ways: identical episode by episode with 1 or 2 workers and 1 or 8 environments in
+    lockstep. Before each episode drew its own downsamplings, one generator served a worker's
+    whole chunk, and the chunks differ with the number of workers."""
+    from osil.stacking.network import StackingNetConfig
+    from osil.stacking.policy import build_net
+
+    demos = {"ab_c": _layout_demos("ab c", 2), "a_bc": _layout_demos("a bc", 2)}
+    net = build_net(StackingNetConfig(D=16, heads=2, nbr_heads=2, hidden=(32, 32),
+                                      dropout_p=0.8), demos, seed=0, batch_tasks=2,
+                    pairs_per_demo=4)
+    eps = EV.make_episodes(demos, 5, seed=3)
+    spec = EV.NetSpec.from_net(net, copies=2, seed=11)
+    runs = {}
+    for workers, batch in ((1, 8), (2, 8), (1, 1)):
+        rows, _ = EV.run_episodes(spec, eps, workers=workers, batch_envs=batch, record=True,
+                                  expert_beta=0.85)
+        runs[(workers, batch)] = rows
+    ref = runs[(1, 8)]
+    outcomes = [r["outcome"] for r in ref]
+    assert "success" in outcomes and len(set(outcomes)) > 1, outcomes  # mixed: a real check
+    # (with one generator per chunk, as before, 2 workers changed an episode's length here)
+    for key, rows in runs.items():
+        assert [r["outcome"] for r in rows] == outcomes, key
+        assert [r["steps"] for r in rows] == [r["steps"] for r in ref], key
+        for r, q in zip(rows, ref):
+            np.testing.assert_array_equal(r["trajectory"]["actions"], q["trajectory"]["actions"])
