@@ -103,8 +103,9 @@ def atomic_write_checked(path: str | Path, data: bytes) -> None:
     atomic_write_bytes(path, header, data)
 
 
-def read_checked(path: str | Path) -> bytes:
-    """The payload of a file written by :func:`atomic_write_checked`; raises
+def read_checked(path: str | Path) -> memoryview:
+    """The payload of a file written by :func:`atomic_write_checked` (a view of the bytes read,
+    not a copy: a large pickle is held once, not twice); raises
     :class:`CorruptFileError` if it is truncated, longer, altered or has no header (written in
     another format), ``FileNotFoundError`` if it does not exist."""
     path = Path(path)
@@ -126,7 +127,7 @@ def read_checked(path: str | Path) -> bytes:
             path, f"is {what} ({len(payload)} bytes of data, its header says {length})")
     if hashlib.sha256(payload).digest() != digest:
         raise CorruptFileError(path, "does not match its sha256 checksum (the file is corrupted)")
-    return bytes(payload)
+    return payload
 
 
 def save_pickle(path: str | Path, obj: Any) -> None:

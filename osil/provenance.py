@@ -41,7 +41,7 @@ PACKAGES = ("numpy", "torch", "mujoco", "dm-control", "gymnasium-robotics", "h5p
 
 _STACKING_WORLD = (
     "osil.stacking.task", "osil.stacking.entities", "osil.stacking.fetch",
-    "osil.stacking.outcomes", "osil.stacking.layouts", "osil.stacking.actions",
+    "osil.stacking.outcomes", "osil.stacking.layouts", "osil.stacking.actions", "osil.validate",
 )
 _STACKING_LEARNING = (
     "osil.stacking.network", "osil.stacking.policy", "osil.stacking.dagger",
@@ -50,6 +50,7 @@ _STACKING_LEARNING = (
 )
 _PARTICLE = (
     "osil.particle.env", "osil.particle.demonstrator", "osil.particle.experiment",
+    "osil.validate",
 )
 
 # The code each kind of artefact depends on. ``module:name`` names one function or class of a
@@ -66,18 +67,87 @@ CODE: dict[str, tuple[str, ...]] = {
     "particle_data": (*_PARTICLE, "osil.data.hdf5", "osil.config:seed_for"),
     "particle_policy": (*_PARTICLE, "osil.particle.models", "osil.nn.attention",
                         "osil.nn.weightnorm", "osil.nn", "osil.data.sampler", "osil.train",
-                        "osil.config:seed_for"),
+                        "osil.stats", "osil.config:seed_for"),
 }
 
 
-def _strip_docstrings(tree: ast.AST) -> ast.AST:
+# Modules that the CODE modules import but that cannot change an artefact's content, with the
+# reason; a module reached by imports must be in CODE[kind] or here (a test walks the imports),
+# so that a new dependency is a decision, not an accident.
+_REPORTS = {m: "reports and pictures, never cached" for m in (
+    "osil.reference", "osil.plotting", "osil.figures", "osil.stacking.report",
+    "osil.stacking.render")}
+_ALWAYS = {
+    "osil": "the package's version string",
+    "osil.config": "config classes and key hashing (seed_for, which draws seeds, is listed)",
+    "osil.io": "paths and the checked file format (a damaged file is refused, not read)",
+    "osil.provenance": "these keys",
+    **_REPORTS,
+}
+_DATA_KEYED = {m: "covered by the data key, part of every policy key" for m in (
+    "osil.stacking.dataset", "osil.data.collect", "osil.data.hdf5")}
+_VIA_CONFIG = "reached only through osil.config's validation of field values"
+NEUTRAL: dict[str, dict[str, str]] = {
+    "stacking_data": {**_ALWAYS, "osil.stats": "success intervals of tables, never cached",
+                      "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG,
+                      "osil.nn.attention": _VIA_CONFIG, "osil.stacking.methods": _VIA_CONFIG},
+    "stacking_policy": {**_ALWAYS, **_DATA_KEYED,
+                        "osil.stats": "success intervals of tables, never cached",
+                        "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG},
+    "particle_data": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,
+                      "osil.stacking.methods": _VIA_CONFIG,
+                      **{m: "the training half of osil.particle.experiment" for m in (
+                          "osil.particle.models", "osil.train", "osil.data.sampler", "osil.nn",
+                          "osil.nn.attention", "osil.stats")}},
+    "particle_policy": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,
+                        "osil.stacking.methods": _VIA_CONFIG,
+                        "osil.data.hdf5": "covered by the data key, part of the policy key"},
+}
+
+
+def _osil_imports(module: str) -> set[str]:
+    """The osil modules ``module`` imports anywhere in its source (function bodies too)."""
+    import importlib.util
+
+    tree = ast.parse(_source_of(module))
+    out: set[str] = set()
     for node in ast.walk(tree):
-        if isinstance(node, (ast.Module, ast.ClassDef, ast.FunctionDef, ast.AsyncFunctionDef)):
-            body = node.body
-            if body and isinstance(body[0], ast.Expr) and isinstance(
-                    getattr(body[0], "value", None), ast.Constant) and isinstance(
-                    body[0].value.value, str):
-                node.body = body[1:] or [ast.Pass()]
+        if isinstance(node, ast.Import):
+            out |= {a.name for a in node.names if a.name.split(".")[0] == "osil"}
+        elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0 \
+                and node.module.split(".")[0] == "osil":
+            for a in node.names:
+                sub = f"{node.module}.{a.name}"
+                try:
+                    is_module = importlib.util.find_spec(sub) is not None
+                except (ImportError, ValueError):
+                    is_module = False
+                out.add(sub if is_module else node.module)
+    return out
+
+
+def import_closure(kind: str) -> set[str]:
+    """Every osil module reachable by imports from the whole modules of ``CODE[kind]``."""
+    todo = [n for n in CODE[kind] if ":" not in n]
+    seen: set[str] = set()
+    while todo:
+        module = todo.pop()
+        if module not in seen:
+            seen.add(module)
+            todo.extend(_osil_imports(module))
+    return seen
+
+
+def _strip_docstrings(tree: ast.AST) -> ast.AST:
+    """Drop every statement that is a bare string: docstrings of modules, classes and functions
+    and the per-field docstrings of the config dataclasses."""
+    for node in ast.walk(tree):
+        for name in ("body", "orelse", "finalbody"):
+            body = getattr(node, name, None)
+            if isinstance(body, list) and body and isinstance(body[0], ast.stmt):
+                kept = [b for b in body if not (isinstance(b, ast.Expr) and isinstance(
+                    b.value, ast.Constant) and isinstance(b.value.value, str))]
+                setattr(node, name, kept or [ast.Pass()])
     return tree
 
 

@@ -86,6 +86,9 @@ def test_an_edited_tolerance_or_time_limit_moves_every_cache_and_a_comment_moves
     runner = _cache_paths(_copy_with(
         tmp_path, "runner", "stacking/evaluation.py",
         lambda s: s.replace("_MIX_STREAM = 7", "_MIX_STREAM = 8")), cache)
+    demonstrator = _cache_paths(_copy_with(
+        tmp_path, "demonstrator", "stacking/demonstrator.py",
+        lambda s: s.replace("gain: float = 0.6", "gain: float = 0.5")), cache)
     comment = _cache_paths(_copy_with(
         tmp_path, "comment", "stacking/outcomes.py",
         lambda s: s.replace('"""', '"""Edited docstring. ', 1) + "\n# a new comment\n"), cache)
@@ -93,6 +96,7 @@ def test_an_edited_tolerance_or_time_limit_moves_every_cache_and_a_comment_moves
     for what in stacking:
         assert tolerance[what] != base[what], what
         assert steps[what] != base[what], what
+        assert demonstrator[what] != base[what], what
     # the evaluation runner makes no demonstration: the datasets keep their key
     assert runner["dataset"] == base["dataset"]
     for what in ("checkpoint", "rollouts", "evaluation", "demo evaluation"):
@@ -103,12 +107,45 @@ def test_an_edited_tolerance_or_time_limit_moves_every_cache_and_a_comment_moves
     assert tolerance["particle checkpoint"] == base["particle checkpoint"]
 
 
+def test_every_module_an_artefact_imports_is_in_its_code_version_or_declared_neutral():
+    """A new import into the code behind a cache must be a decision: either its module joins
+    CODE[kind] (editing it then moves the caches) or NEUTRAL[kind] says why it cannot change the
+    content."""
+    from osil.provenance import CODE, NEUTRAL, import_closure
+
+    for kind in CODE:
+        listed = {n.partition(":")[0] for n in CODE[kind]}
+        unexplained = import_closure(kind) - listed - set(NEUTRAL[kind])
+        assert not unexplained, (kind, sorted(unexplained))
+        # and nothing declared neutral is also listed (one place for each module)
+        assert not {n for n in CODE[kind] if ":" not in n} & set(NEUTRAL[kind]), kind
+
+
+def test_training_and_evaluation_refuse_data_that_is_not_the_configs():
+    """Their caches are keyed by the config's data: data built otherwise is refused, not
+    trained on under that key."""
+    cfg = load_config("stacking", "ci")
+    data = X.StackingData({}, {}, {}, load_config("stacking_data", "ci"))
+    for call in (lambda: X.evaluate_demo(cfg, data, progress=False),
+                 lambda: X.train_method(cfg, "bc", data, progress=False),
+                 lambda: X.evaluate_method(cfg, "bc", torch.nn.Linear(1, 1), data)):
+        with pytest.raises(ValueError, match="not the dataset of the config"):
+            call()
+    assert X.data_identity(cfg)["tasks"] == sorted(
+        D.task_name(lay) for ls in X.task_layouts(cfg).values() for lay in ls)
+
+
 def test_source_fingerprint_ignores_comments_docstrings_and_layout():
     a = 'def f(x):\n    """Doc."""\n    return x + 1  # add one\n'
     b = "def f(x):\n\n    # another comment\n    return (x +\n            1)\n"
     c = "def f(x):\n    return x + 2\n"
     assert source_fingerprint(a) == source_fingerprint(b)
     assert source_fingerprint(a) != source_fingerprint(c)
+    # the per-field docstrings of a config dataclass are documentation too
+    d = 'class C:\n    x: int = 1\n    """What x is."""\n    y: int = 2\n'
+    e = 'class C:\n    x: int = 1\n    """What x is, reworded."""\n    y: int = 2\n'
+    assert source_fingerprint(d) == source_fingerprint(e)
+    assert source_fingerprint(d) != source_fingerprint(e.replace("y: int = 2", "y: int = 3"))
 
 
 def test_code_versions_exist_for_every_kind_and_differ():
@@ -137,14 +174,21 @@ def test_weights_with_the_same_sum_have_different_digests_and_evaluations():
     assert X.rollouts_path(cfg, "dagger", 1, nets[0]) != X.rollouts_path(cfg, "dagger", 1, nets[1])
 
 
-def test_speed_settings_are_in_no_key():
+def test_speed_settings_are_in_no_key_and_training_threads_are():
     """Workers and lockstep batch size change speed only (see the test below), so they share
-    every cache; the data config's workers likewise."""
+    every cache; the data config's workers likewise. Training threads change float rounding,
+    so they are part of the run's key."""
     import dataclasses
 
     cfg = load_config("stacking", "ci")
-    fast = dataclasses.replace(cfg, eval_workers=4, batch_envs=3, torch_threads=2)
+    fast = dataclasses.replace(cfg, eval_workers=4, batch_envs=3)
     assert X.run_dir(cfg) == X.run_dir(fast)
+    assert X.run_dir(cfg) != X.run_dir(dataclasses.replace(cfg, torch_threads=2))
+    from osil.particle import experiment as P
+
+    pcfg = load_config("particle", "ci")
+    assert P.checkpoint_path(pcfg, "plain_lstm", 2) != P.checkpoint_path(
+        dataclasses.replace(pcfg, threads=2), "plain_lstm", 2)
     dcfg = load_config("stacking_data", "ci")
     assert D.dataset_path(dcfg, "train") == D.dataset_path(
         dataclasses.replace(dcfg, workers=7), "train")
@@ -166,31 +210,39 @@ def _layout_demos(layout: str, n: int) -> list:
 
 
 @pytest.mark.slow
-def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch():
-    """DAgger rollouts (temporal dropout, expert mixing, placements) of a policy whose episodes
-    end both ways: identical episode by episode with 1 or 2 workers and 1 or 8 environments in
-    lockstep. Before each episode drew its own downsamplings, one generator served a worker's
-    whole chunk, and the chunks differ with the number of workers."""
+@pytest.mark.parametrize("head", ["discrete", "continuous"])
+def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch(head):
+    """DAgger rollouts (temporal dropout, expert mixing, placements, the policy's actions) of a
+    briefly trained policy whose episodes end in different ways: identical episode by episode
+    and action by action with 1 or 2 workers and 1, 3 or 8 environments in lockstep. Two faults
+    this catches: one dropout generator per worker's chunk (the chunks differ with the number
+    of workers), and float32 acting, whose rounding depends on the batch (the l2 head's actions
+    moved by up to ~3e-4 within an episode between 1 and 8 environments)."""
     from osil.stacking.network import StackingNetConfig
-    from osil.stacking.policy import build_net
+    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.train import Trainer
 
-    demos = {"ab_c": _layout_demos("ab c", 2), "a_bc": _layout_demos("a bc", 2)}
-    net = build_net(StackingNetConfig(D=16, heads=2, nbr_heads=2, hidden=(32, 32),
-                                      dropout_p=0.8), demos, seed=0, batch_tasks=2,
-                    pairs_per_demo=4)
-    eps = EV.make_episodes(demos, 5, seed=3)
-    spec = EV.NetSpec.from_net(net, copies=2, seed=11)
+    demos = {"ab_c": _layout_demos("ab c", 2), "a_bc": _layout_demos("a bc", 2),
+             "abc": _layout_demos("abc", 2)}
+    net = build_net(StackingNetConfig(D=32, heads=2, nbr_heads=2, hidden=(128, 128),
+                                      dropout_p=0.8, action_head=head), demos, seed=0,
+                    batch_tasks=2, pairs_per_demo=4)
+    trainer = Trainer(net, make_batch_fn(PairSampler(demos, 2, 4)), loss_fn, seed=0,
+                      device="cpu")
+    trainer.fit(60, progress=False)
+    eps = EV.make_episodes(demos, 4, seed=3)
+    spec = EV.NetSpec.from_net(trainer.model, copies=4, seed=11)
     runs = {}
-    for workers, batch in ((1, 8), (2, 8), (1, 1)):
+    for workers, batch in ((1, 8), (2, 8), (1, 1), (1, 3)):
         rows, _ = EV.run_episodes(spec, eps, workers=workers, batch_envs=batch, record=True,
-                                  expert_beta=0.85)
+                                  expert_beta=0.5)
         runs[(workers, batch)] = rows
     ref = runs[(1, 8)]
     outcomes = [r["outcome"] for r in ref]
-    assert "success" in outcomes and len(set(outcomes)) > 1, outcomes  # mixed: a real check
-    # (with one generator per chunk, as before, 2 workers changed an episode's length here)
+    assert len(set(outcomes)) > 1, outcomes  # episodes that end in different ways
     for key, rows in runs.items():
         assert [r["outcome"] for r in rows] == outcomes, key
         assert [r["steps"] for r in rows] == [r["steps"] for r in ref], key
         for r, q in zip(rows, ref):
-            np.testing.assert_array_equal(r["trajectory"]["actions"], q["trajectory"]["actions"])
+            np.testing.assert_array_equal(r["trajectory"]["actions"], q["trajectory"]["actions"],
+                                          err_msg=str(key))

@@ -121,7 +121,7 @@ def test_act_reads_only_the_frames_and_blocks_of_its_slots(head):
     rng = np.random.default_rng(5)
     conds = [fake_demo(rng, 2, 12), fake_demo(rng, 5, 40, target=3), fake_demo(rng, 3, 25)]
     net = net_for({f"t{i}": [d, d] for i, d in enumerate(conds)}, action_head=head)
-    pol = LearnedPolicy(net, conds, copies=4, seed=1)
+    pol = LearnedPolicy(net, conds, copies=4, seed=1, act_dtype=torch.float32)  # as the net
     assert pol.num_blocks == 5 and pol._blocks.tolist() == [2, 5, 3] * 4
     obs = [{"block_rel": d.obs["block_rel"][4], "gripper_state": d.obs["gripper_state"][4]}
            for d in conds]

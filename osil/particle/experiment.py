@@ -153,8 +153,10 @@ def iterations_for(cfg: ParticleConfig, architecture: str) -> int:
 
 
 # fields that do not change how one (architecture, N) policy trains: runs that differ only in
-# these share checkpoints (e.g. a notebook run on a subset of N reuses the full run's policies)
-_NOT_TRAINING = ("landmarks", "architectures", "eval_episodes", "threads")
+# these share checkpoints (e.g. a notebook run on a subset of N reuses the full run's policies);
+# ``threads`` is not one of them: a reduction's float rounding depends on how many threads
+# split it
+_NOT_TRAINING = ("landmarks", "architectures", "eval_episodes")
 
 
 def checkpoint_path(cfg: ParticleConfig, architecture: str, num_landmarks: int) -> Path:

@@ -73,6 +73,7 @@ class StackingData:
     heldout: dict  # {task: [Demo]} held-out demonstrations (training and test layouts)
     split_of: dict  # task -> "train" | "test"
     data_config: object
+    key: dict = field(default_factory=dict)  # what load_data read (:func:`data_identity`)
 
 
 def task_layouts(cfg: StackingConfig) -> dict[str, list]:
@@ -83,11 +84,32 @@ def task_layouts(cfg: StackingConfig) -> dict[str, list]:
                     or len(lay.stages) <= cfg.max_stages] for split, ls in lays.items()}
 
 
-def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
-    dcfg = load_config("stacking_data", cfg.data_scale)
+def _split_of(cfg: StackingConfig) -> dict[str, str]:
     lays = task_layouts(cfg)
     split_of = {task_name(lay): "train" for lay in lays["train"]}
     split_of.update({task_name(lay): "test" for lay in lays["test"]})
+    return split_of
+
+
+def data_identity(cfg: StackingConfig) -> dict:
+    """What :func:`load_data` reads for ``cfg``: the dataset's key and the tasks kept."""
+    dcfg = load_config("stacking_data", cfg.data_scale)
+    return {"data": data_key(dcfg), "tasks": sorted(_split_of(cfg))}
+
+
+def _check_data(cfg: StackingConfig, data: StackingData) -> None:
+    """The caches of training and evaluation are keyed by ``cfg``'s data (:func:`run_key`):
+    refuse data that is not what :func:`load_data` gives for ``cfg``."""
+    if data.key != data_identity(cfg):
+        raise ValueError(
+            "this data is not the dataset of the config (its data_scale / max_stages, or built "
+            "by hand): training and evaluation results are cached under the config's data, so "
+            "pass X.load_data(cfg), or train with osil.train.Trainer directly")
+
+
+def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
+    dcfg = load_config("stacking_data", cfg.data_scale)
+    split_of = _split_of(cfg)
     if not split_of:
         raise ValueError(f"max_stages={cfg.max_stages} leaves no task of the {cfg.data_scale!r} "
                          "data: raise it or set None")
@@ -96,7 +118,8 @@ def load_data(cfg: StackingConfig, progress: bool = True) -> StackingData:
     train, heldout = (load_dataset(dcfg, split, progress, obs_keys=DEMO_OBS_KEYS,
                                    extras=DEMO_EXTRAS) for split in ("train", "heldout"))
     return StackingData({t: d for t, d in train.items() if t in split_of},
-                        {t: d for t, d in heldout.items() if t in split_of}, split_of, dcfg)
+                        {t: d for t, d in heldout.items() if t in split_of}, split_of, dcfg,
+                        data_identity(cfg))
 
 
 # ------------------------------------------------------------------------------ training
@@ -118,8 +141,20 @@ def run_key(cfg: StackingConfig) -> dict:
     """What determines a run's checkpoints, rollouts and evaluations (``osil.provenance``): the
     training fields, the data's key (its config and code) and the learning code's version."""
     dcfg = load_config("stacking_data", cfg.data_scale)
-    return {"train": {k: config_dict(cfg)[k] for k in (*_TRAIN_FIELDS, "ema_decay")},
-            "data": data_key(dcfg), "code": code_version("stacking_policy")}
+    # torch_threads and the device: a reduction's float rounding depends on how many threads
+    # split it, and CUDA kernels round differently from CPU ones
+    return {"train": {k: config_dict(cfg)[k] for k in (*_TRAIN_FIELDS, "ema_decay",
+                                                        "torch_threads")},
+            "device": training_device(), "data": data_key(dcfg),
+            "code": code_version("stacking_policy")}
+
+
+def training_device() -> str:
+    """Where :func:`train_method` trains: CUDA when present (as :class:`osil.train.Trainer`
+    picks), else the CPU."""
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
 
 
 def run_dir(cfg: StackingConfig) -> Path:
@@ -173,8 +208,9 @@ def evaluation_path(cfg: StackingConfig, method: str, spec, episodes: int) -> Pa
     weights' digest, ensemble size and seed; or a scripted spec) on ``episodes`` episodes per
     task, in :func:`run_dir` (whose key holds the data and the code)."""
     key = {"method": method, "episodes": episodes, "seed": cfg.seed}
-    if isinstance(spec, EV.NetSpec):
-        key.update(weights=state_digest(spec.state), copies=spec.copies, ensemble_seed=spec.seed)
+    if isinstance(spec, EV.NetSpec):  # the weights and the preprocessing / head around them
+        key.update(weights=state_digest(spec.state), copies=spec.copies, ensemble_seed=spec.seed,
+                   net=repr(spec.config))
     else:
         key["spec"] = repr(spec)
     return run_dir(cfg) / f"eval_{method}_{config_hash(key)}.pkl"
@@ -203,6 +239,7 @@ def train_method(
     """Train (or resume, or load) ``method``: BC pre-training, then its DAgger rounds."""
     set_torch_threads(cfg.torch_threads)
     data = data or load_data(cfg, progress)
+    _check_data(cfg, data)
     nc = net_config(cfg, method)
     cond = _stem(cfg, method) if nc.action_head != "continuous" else nc.conditioning  # seeds
     extra: dict = {}
@@ -236,6 +273,7 @@ def train_method(
                 seed_for(cfg.seed, cond, "stagewise", r), copies=cfg.ensemble,
                 workers=cfg.eval_workers, batch_envs=cfg.batch_envs))
         trainer = Trainer(net, make_batch_fn(sampler), loss_fn, seed=seed,
+                          device=training_device(),
                           meta=model_meta(cfg, method, r), checkpoint_path=path,
                           iterations_per_epoch=cfg.iterations_per_epoch, checkpoint_every=1,
                           callbacks=cbs, ema_decay=cfg.ema_decay)
@@ -285,6 +323,7 @@ def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
     """Greedy policy (``ensemble`` copies), ``episodes`` (default ``eval_episodes_per_task``)
     episodes per task of the held-out demonstrations (training and test layouts), one row per
     episode."""
+    _check_data(cfg, data)
     episodes = episodes or cfg.eval_episodes_per_task
     spec = EV.NetSpec.from_net(net, cfg.ensemble, seed_for(cfg.seed, method, "ensemble"))
     return _cached(evaluation_path(cfg, method, spec, episodes), lambda: EV.evaluate(
@@ -296,6 +335,7 @@ def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
 def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
                   ) -> pd.DataFrame:
     """The scripted demonstrator (with the data's injected noise) on the same episodes."""
+    _check_data(cfg, data)
     spec = EV.ScriptedSpec(data.data_config.noise_std)
     return _cached(evaluation_path(cfg, "demo", spec, cfg.eval_episodes_per_task),
                    lambda: EV.evaluate(
@@ -486,6 +526,7 @@ def __getattr__(name):
 __all__ = [
     "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "by_round",
     "checkpoint_path", "evaluate_demo", "evaluate_earlier_rounds", "evaluate_method",
-    "evaluation_path", "load_data", "load_policy", "model_meta", "net_config", "rollouts_path",
-    "run", "run_dir", "run_key", "task_layouts", "train_method", "training_groups", *_REPORT,
+    "data_identity", "evaluation_path", "load_data", "load_policy", "model_meta", "net_config",
+    "rollouts_path", "run", "run_dir", "run_key", "task_layouts", "train_method",
+    "training_groups", "training_device", *_REPORT,
 ]

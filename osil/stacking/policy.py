@@ -21,6 +21,7 @@
 
 from __future__ import annotations
 
+import copy
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -216,6 +217,14 @@ def embed_each(net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: in
     return N.DemoEmbedding(h, time_mask, block_mask, K)
 
 
+# Acting runs in float64 and rounds the action to float32 at the end. A batched forward's
+# float32 rounding depends on the batch around a row (how many rows a matrix product has, how
+# far the frames are padded): measured up to ~3e-6 on an l2 action within an episode, which moves
+# that episode. In float64 those differences are ~1e-15, below float32's resolution, so an
+# episode's actions do not depend on which episodes share its lockstep batch or its worker.
+ACT_DTYPE = torch.float64
+
+
 class LearnedPolicy:
     """Greedy policy of a trained network, conditioned on one demonstration per environment.
 
@@ -225,6 +234,8 @@ class LearnedPolicy:
         copies: ensemble size K for temporal dropout ("full" conditioning; 1 otherwise).
         seed: seeds the K downsamplings of slot i with ``seed_for(seed, "slot", i)``, unless
             ``seeds`` gives each slot's seed (the evaluation passes one per episode).
+        act_dtype: the precision of the per-step forward (:data:`ACT_DTYPE`: float64, so that
+            batching cannot change an action; the embedding is computed in the network's own).
 
     :meth:`act` takes the observations of any subset of the slots and returns their actions
     from ONE forward pass; the demonstration embeddings are computed once, here, each on its own
@@ -235,7 +246,8 @@ class LearnedPolicy:
     """
 
     def __init__(self, net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int = 10,
-                 seed: int = 0, seeds: Sequence[int] | None = None):
+                 seed: int = 0, seeds: Sequence[int] | None = None,
+                 act_dtype: torch.dtype = ACT_DTYPE):
         self.net = net.eval()
         self.device = next(net.parameters()).device
         if seeds is None:
@@ -243,7 +255,11 @@ class LearnedPolicy:
         if len(seeds) != len(demos):
             raise ValueError(f"{len(seeds)} seeds for {len(demos)} demonstrations: pass one "
                              "seed per demonstration slot")
-        self.embedding = embed_each(net, demos, copies, seeds, self.device)
+        e = embed_each(net, demos, copies, seeds, self.device)  # exact per demonstration
+        self.act_dtype = act_dtype
+        self._act_net = (net if act_dtype == next(net.parameters()).dtype
+                         else copy.deepcopy(net).to(act_dtype).eval())
+        self.embedding = N.DemoEmbedding(e.h.to(act_dtype), e.time_mask, e.block_mask, e.copies)
         self.num_blocks = self.embedding.h.shape[2]
         e = self.embedding
         # per embedding row: 1 + the last real frame / block (what a slot's pass must keep)
@@ -275,7 +291,8 @@ class LearnedPolicy:
                              "observation with the slot (index) of its own demonstration")
         obs = collate_obs([o[BLOCK_KEY] for o in observations],
                           [o[ROBOT_KEY] for o in observations], nb, self.device)
-        a = self.net.act(emb, obs, di)  # (n, 4)
+        obs = N.Observation(obs.blocks.to(self.act_dtype), obs.robot.to(self.act_dtype))
+        a = self._act_net.act(emb, obs, di)  # (n, 4)
         return np.clip(a.cpu().numpy().astype(np.float32), -1.0, 1.0)
 
 
