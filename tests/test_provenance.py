@@ -246,3 +246,27 @@ def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch(head)
         for r, q in zip(rows, ref):
             np.testing.assert_array_equal(r["trajectory"]["actions"], q["trajectory"]["actions"],
                                           err_msg=str(key))
+
+
+@pytest.mark.slow
+def test_a_dagger_run_is_the_same_on_any_number_of_evaluation_workers(tmp_path, monkeypatch):
+    """End to end at ci scale (BC, a DAgger round from rollouts, stage-wise points): 1 worker
+    with 8 environments in lockstep and 2 workers with 3 give the same losses, the same
+    rollouts and bit-identical weights (they differed from the first DAgger epoch on when the
+    dropout generator was seeded per worker's chunk)."""
+    import dataclasses
+
+    base = dataclasses.replace(load_config("stacking", "ci"), methods=("dagger",))
+    out = {}
+    for workers, batch in ((1, 8), (2, 3)):
+        monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / f"w{workers}"))
+        cfg = dataclasses.replace(base, eval_workers=workers, batch_envs=batch)
+        res = X.train_method(cfg, "dagger", progress=False)
+        out[workers] = (res.history, res.dagger_rows[0], state_digest(res.net))
+    (h1, r1, d1), (h2, r2, d2) = out[1], out[2]
+    assert h1["loss"].tolist() == h2["loss"].tolist()
+    stage = [c for c in h1.columns if c.endswith("_success")]
+    assert stage and h1[stage].equals(h2[stage])  # the stage-wise points too
+    cols = ["task", "episode", "outcome", "steps", "stages_completed"]
+    assert r1[cols].equals(r2[cols])
+    assert d1 == d2

@@ -252,6 +252,8 @@ class LearnedPolicy:
         self.device = next(net.parameters()).device
         if seeds is None:
             seeds = [seed_for(seed, "slot", i) for i in range(len(demos))]
+        if not len(demos):
+            raise ValueError("LearnedPolicy needs at least one demonstration to condition on")
         if len(seeds) != len(demos):
             raise ValueError(f"{len(seeds)} seeds for {len(demos)} demonstrations: pass one "
                              "seed per demonstration slot")
