@@ -107,13 +107,16 @@ def test_a_table_and_a_figure_of_one_name_keep_both_entries(tmp_path):
     assert text == json.dumps(dict(sorted(manifest.items())), indent=2) + "\n"  # the style
 
 
-def test_committed_manifest_lists_only_files_that_exist():
+def test_committed_manifest_lists_exactly_the_committed_files():
+    """Every committed figure and table has its provenance entry, and every entry its file."""
     figures = repo_root() / "figures"
     manifest = json.loads((figures / "manifest.json").read_text())
     for name, entry in manifest.items():
         assert name in entry["files"], name
         for f in entry["files"]:
             assert (figures / f).exists(), f
+    files = {p.name for p in figures.iterdir() if p.is_file() and not p.name.startswith(".")}
+    assert files - {"manifest.json"} == set(manifest)
 
 
 def test_ci_scale_never_writes_figures(monkeypatch):
