@@ -1,5 +1,6 @@
-"""A block-stacking evaluation killed with SIGKILL leaves nothing half-written: the rerun
-evaluates again and gives exactly the numbers of an uninterrupted evaluation."""
+"""A block-stacking evaluation killed with SIGKILL resumes where it stopped: the parts it
+finished are kept, only the rest run again, and the result is exactly an uninterrupted
+evaluation's."""
 
 from __future__ import annotations
 
@@ -16,51 +17,57 @@ from osil.config import load_config, seed_for
 from osil.stacking import evaluation as EV
 from osil.stacking import experiment as X
 
-# Evaluates the Demo policy of the ci config into the cache; "started" is printed once the
-# data is loaded, just before the episodes run.
+# Evaluates the Demo policy of the ci config into the cache in parts of 4 episodes, counting
+# the episodes it runs; "started" is printed once the data is loaded.
 _SCRIPT = """
-import sys
 from osil.config import load_config
-from osil.stacking import experiment as X
+from osil.stacking import evaluation as EV, experiment as X
+EV.PART_EPISODES = 4
+ran = []
+real = EV.run_episodes
+EV.run_episodes = lambda spec, eps, **kw: ran.extend(eps) or real(spec, eps, **kw)
 cfg = load_config("stacking", "ci", eval_episodes_per_task=6)
 data = X.load_data(cfg, progress=False)
 print("started", flush=True)
 X.evaluate_demo(cfg, data, progress=False)
-print("done", flush=True)
+print("ran", len(ran), flush=True)
 """
 
 
 @pytest.mark.slow
-def test_an_evaluation_killed_midway_reruns_to_the_same_numbers(tmp_path, monkeypatch):
+def test_an_evaluation_killed_midway_resumes_to_the_same_numbers(tmp_path, monkeypatch):
     cache = tmp_path / "cache"
     env = {**os.environ, "OSIL_CACHE_DIR": str(cache), "MUJOCO_GL": "egl"}
     cmd = [sys.executable, "-c", _SCRIPT]
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(cache))
+    cfg = load_config("stacking", "ci", eval_episodes_per_task=6)
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "started"
-        time.sleep(1.0)  # inside the episodes (they take several seconds)
+        run = X.run_dir(cfg)
+        deadline = time.monotonic() + 120
+        while not list(run.glob("*.parts/part_*.pkl")) and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert proc.poll() is None, "the evaluation ended before it could be killed"
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait(timeout=30)
     finally:
         if proc.poll() is None:
             proc.kill()
-    monkeypatch.setenv("OSIL_CACHE_DIR", str(cache))
-    cfg = load_config("stacking", "ci", eval_episodes_per_task=6)
-    run = X.run_dir(cfg)
     assert not list(run.glob("eval_*.pkl")), "a killed evaluation left a result"
+    kept = len(list(run.glob("*.parts/part_*.pkl")))
+    total = 6 * (len(X.task_layouts(cfg)["train"]) + len(X.task_layouts(cfg)["test"]))
+    assert 1 <= kept < -(-total // 4), kept
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
-    assert rerun.returncode == 0 and "done" in rerun.stdout, rerun.stderr
-    assert not list(run.glob(".*.tmp")), "a temporary file was left behind"
+    assert rerun.returncode == 0, rerun.stderr
+    assert f"ran {total - 4 * kept}" in rerun.stdout  # only the parts not yet done
+    assert not list(run.glob("*.parts")) and not list(run.glob(".*.tmp"))
 
-    monkeypatch.setenv("OSIL_CACHE_DIR", str(cache))
     data = X.load_data(cfg, progress=False)
     cached = X.evaluate_demo(cfg, data, progress=False)  # read back from the rerun's file
     fresh = EV.evaluate(EV.ScriptedSpec(data.data_config.noise_std), data.heldout, 6,
                         seed_for(cfg.seed, "evaluation"), data.split_of, batch_envs=5)
     cols = ["task", "episode", "seed", "outcome", "success", "steps", "stages_completed"]
-    outcomes = set(cached["outcome"])
-    assert len(cached) == 6 * len(data.heldout)
+    assert len(cached) == total
     pd.testing.assert_frame_equal(cached[cols].reset_index(drop=True),
                                   fresh[cols].reset_index(drop=True))
-    assert outcomes  # the comparison covered real episodes

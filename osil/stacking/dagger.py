@@ -27,7 +27,7 @@ import numpy as np
 
 from osil.data.hdf5 import Demo as StoredDemo
 from osil.stacking.actions import discretise
-from osil.stacking.evaluation import NetSpec, make_episodes, run_episodes
+from osil.stacking.evaluation import NetSpec, make_episodes, run_episodes_in_parts
 
 # A new state: some block moved by 1 mm relative to the gripper, the fingers by 1 mm, or the
 # grip command flipped (the network's inputs; mm is below what the policy resolves anyway).
@@ -92,18 +92,21 @@ def collect_rollouts(
     start_stages: str | int = 0,
     labeller=None,
     expert_beta: float = 0.0,
+    parts_dir=None,
 ) -> tuple[dict[str, list[StoredDemo]], list[dict]]:
     """Roll ``net`` out (greedy, ``copies`` ensemble) on the tasks of ``demos``, conditioned on
     those demonstrations; return the labelled rollouts per task and the episode rows (without
     trajectories). ``start_stages="all"``: also from every stage start, one stage each.
     ``labeller``: ``DemoParams`` of the labelling demonstrator (default ``LABELLER_PARAMS``).
     ``expert_beta``: probability that a rollout step executes the labeller's action instead of
-    the policy's (the mixture policy of DAgger; 0: the policy alone)."""
+    the policy's (the mixture policy of DAgger; 0: the policy alone). ``parts_dir``: save the
+    rollouts in parts there and resume from them (``evaluation.run_episodes_in_parts``)."""
     eps = make_episodes(demos, episodes_per_task, seed, start_stages=start_stages,
                         one_stage=start_stages == "all")
     spec = NetSpec.from_net(net, copies, seed)
-    rows, _ = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=True,
-                           labeller=labeller, expert_beta=expert_beta)
+    rows, _ = run_episodes_in_parts(spec, eps, parts_dir, workers=workers,
+                                    batch_envs=batch_envs, record=True, labeller=labeller,
+                                    expert_beta=expert_beta)
     new = rows_to_demos(rows, bins)
     return new, [{k: v for k, v in r.items() if k != "trajectory"} for r in rows]
 

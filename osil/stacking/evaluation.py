@@ -30,6 +30,7 @@ import time
 from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -331,6 +332,44 @@ def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: in
     return rows, stats
 
 
+# Episodes per resumable part of a long run (:func:`run_episodes_in_parts`): a killed
+# evaluation loses at most one part; at 16 environments per worker a part of 256 keeps the
+# lockstep batches full for all but its last few episodes.
+PART_EPISODES = 256
+
+
+def run_episodes_in_parts(spec, episodes: list[dict], parts_dir: str | Path | None,
+                          part_episodes: int | None = None, **kwargs
+                          ) -> tuple[list[dict], dict]:
+    """:func:`run_episodes` in parts of ``part_episodes`` episodes, each saved (checked pickle)
+    under ``parts_dir`` as it finishes and reused on a rerun: a killed run resumes where it
+    stopped. The rows are those of one call (every episode depends on its own seed alone), so
+    the part size (default :data:`PART_EPISODES`) changes only what a kill loses.
+    ``parts_dir=None``: one call, nothing saved.
+    The caller removes ``parts_dir`` once it has stored the whole result."""
+    from osil.io import load_pickle, save_pickle
+
+    if parts_dir is None:
+        return run_episodes(spec, episodes, **kwargs)
+    part_episodes = part_episodes or PART_EPISODES
+    parts_dir = Path(parts_dir)
+    parts_dir.mkdir(parents=True, exist_ok=True)
+    rows: list[dict] = []
+    stats: dict = {"policy_s": 0.0, "env_s": 0.0, "steps": 0, "calls": 0, "wall_s": 0.0}
+    for i, start in enumerate(range(0, len(episodes), part_episodes)):
+        path = parts_dir / f"part_{i:05d}_of_{part_episodes}.pkl"
+        if path.exists():
+            rows += load_pickle(path)
+            continue
+        part, st = run_episodes(spec, episodes[start:start + part_episodes], **kwargs)
+        save_pickle(path, part)
+        rows += part
+        for k in stats:
+            stats[k] += st.get(k, 0)
+    stats["episodes"] = len(episodes)
+    return rows, stats
+
+
 # ------------------------------------------------------------------------------ evaluations
 
 def make_episodes(
@@ -362,11 +401,14 @@ def make_episodes(
 
 def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]], episodes_per_task: int, seed: int,
              split_of: Mapping[str, str] | None = None, *, workers: int = 1,
-             batch_envs: int = 16, progress: bool = False) -> pd.DataFrame:
-    """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...)."""
+             batch_envs: int = 16, progress: bool = False,
+             parts_dir: str | Path | None = None) -> pd.DataFrame:
+    """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...).
+    ``parts_dir``: save the episodes in parts there as they finish and resume from them
+    (:func:`run_episodes_in_parts`)."""
     eps = make_episodes(demos, episodes_per_task, seed, split_of)
-    rows, stats = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs,
-                               progress=progress)
+    rows, stats = run_episodes_in_parts(spec, eps, parts_dir, workers=workers,
+                                        batch_envs=batch_envs, progress=progress)
     df = pd.DataFrame(rows)
     df.attrs["stats"] = stats
     return df
@@ -451,7 +493,8 @@ def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
 
 
 __all__ = [
-    "NetSpec", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
-    "evaluate_stagewise", "make_episodes", "outcome_breakdown", "run_episodes", "run_lockstep",
+    "NetSpec", "PART_EPISODES", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
+    "evaluate_stagewise", "make_episodes", "outcome_breakdown", "run_episodes",
+    "run_episodes_in_parts", "run_lockstep",
     "stagewise_curves", "success_table",
 ]

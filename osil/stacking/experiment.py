@@ -22,7 +22,9 @@ labeller and ``dagger_beta``, :func:`labeller_tag`) are :class:`osil.train.Train
 (resume exactly; their history holds the stage-wise points), ``<...>_round<r>_lab<hash>_by<digest>
 _rollouts.pkl`` the labelled DAgger rollouts of round r, named by the digest of the weights that
 rolled out (:func:`rollouts_path`), and ``eval_<method>_<hash>.pkl`` an evaluation, keyed by the
-weights' digest, the ensemble and the episode count (:func:`evaluation_path`). Pickles and
+weights' digest, the ensemble and the episode count (:func:`evaluation_path`); while an
+evaluation or a round's rollouts run, their finished parts wait in ``<file>.parts/`` (a killed
+run resumes from them; removed once the file is written). Pickles and
 checkpoints carry a digest checked on load (``osil.io``). A checkpoint of another architecture or
 variant is refused with :class:`osil.train.CheckpointError`.
 """
@@ -30,6 +32,7 @@ variant is refused with :class:`osil.train.CheckpointError`.
 from __future__ import annotations
 
 import dataclasses
+import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -250,14 +253,10 @@ def train_method(
     for r in range(rounds_of(cfg, method) + 1):
         if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
             rpath = rollouts_path(cfg, method, r, policy)
-            if rpath.exists():
-                new, rows = load_pickle(rpath)
-            else:
-                new, rows = DG.collect_rollouts(
-                    policy, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
-                    bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
-                    batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r)
-                save_pickle(rpath, (new, rows))
+            new, rows = _cached(rpath, lambda parts, policy=policy, r=r: DG.collect_rollouts(
+                policy, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
+                bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
+                batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r, parts_dir=parts))
             extra = DG.aggregate(extra, policy_view(new))  # the file keeps every observation
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
         sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra)
@@ -309,12 +308,21 @@ def load_policy(cfg: StackingConfig, method: str, path: str | Path | None = None
 
 # ------------------------------------------------------------------------------ evaluation
 
+def _parts_dir(path: Path) -> Path:
+    """Where the parts of ``path``'s episodes are kept until ``path`` is written."""
+    return path.with_name(path.name + ".parts")
+
+
 def _cached(path: Path, fn):
+    """``path``'s result, or ``fn(parts_dir)`` saved there (its episodes run in resumable
+    parts under ``parts_dir``, removed once the whole result is saved)."""
     if path.exists():
         return load_pickle(path)
-    df = fn()
-    save_pickle(path, df)
-    return df
+    parts = _parts_dir(path)
+    result = fn(parts)
+    save_pickle(path, result)
+    shutil.rmtree(parts, ignore_errors=True)
+    return result
 
 
 def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
@@ -326,10 +334,10 @@ def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
     _check_data(cfg, data)
     episodes = episodes or cfg.eval_episodes_per_task
     spec = EV.NetSpec.from_net(net, cfg.ensemble, seed_for(cfg.seed, method, "ensemble"))
-    return _cached(evaluation_path(cfg, method, spec, episodes), lambda: EV.evaluate(
+    return _cached(evaluation_path(cfg, method, spec, episodes), lambda parts: EV.evaluate(
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-        progress=progress).assign(method=method))
+        progress=progress, parts_dir=parts).assign(method=method))
 
 
 def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
@@ -338,10 +346,10 @@ def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
     _check_data(cfg, data)
     spec = EV.ScriptedSpec(data.data_config.noise_std)
     return _cached(evaluation_path(cfg, "demo", spec, cfg.eval_episodes_per_task),
-                   lambda: EV.evaluate(
+                   lambda parts: EV.evaluate(
         spec, data.heldout, cfg.eval_episodes_per_task, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-        progress=progress).assign(method="demo"))
+        progress=progress, parts_dir=parts).assign(method="demo"))
 
 
 @dataclass
