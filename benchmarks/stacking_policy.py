@@ -9,6 +9,9 @@ Prints, measured in this run:
 * ms per action with the demonstration embedding cached (10-copy ensemble);
 * policy time per environment step when 16 environments share one forward vs one at a time,
   with the evaluation's 10-copy ensemble (what notebook 03 runs) and with one copy;
+* the cost of acting in float64 (the default, so that batching cannot move an action) against
+  float32: policy time per step at 16 batched environments, and evaluation episodes/s on one
+  worker;
 * evaluation episodes/s end to end (untrained policy: episodes run to the time limit) with 1 and
   2 worker processes: the first call (2 workers: includes starting the pool) and a second one
   (the pool of ``osil.stacking.dataset.worker_pool`` already running, as for every evaluation
@@ -69,7 +72,7 @@ def scripted_demos(layout: str, n: int):
     return out
 
 
-def acting(demos, reps: int, copies: int = 10) -> dict:
+def acting(demos, reps: int, copies: int = 10, act_dtype=None) -> dict:
     from osil.stacking.network import StackingNetConfig, StackingPolicyNet
     from osil.stacking.policy import LearnedPolicy
 
@@ -77,7 +80,7 @@ def acting(demos, reps: int, copies: int = 10) -> dict:
     torch.manual_seed(0)
     net = StackingPolicyNet(StackingNetConfig(D=64, action_head="continuous")).eval()
     conds = [demos[i % len(demos)] for i in range(16)]
-    pol = LearnedPolicy(net, conds, copies=copies, seed=0)
+    pol = LearnedPolicy(net, conds, copies=copies, seed=0, act_dtype=act_dtype)
     obs = [{"block_rel": d.obs["block_rel"][0], "gripper_state": d.obs["gripper_state"][0]}
            for d in conds]
     pol.act(obs[:1], [0])
@@ -127,6 +130,25 @@ def main(argv=None):
               f"{a['ms_per_env_step_alone']:.2f}   16 batched "
               f"{a['ms_per_env_step_batched16']:.2f}   speed-up "
               f"{a['ms_per_env_step_alone'] / a['ms_per_env_step_batched16']:.1f}x")
+    # acting precision: float64 (the default: batching cannot move an action) against float32
+    a32, a64 = (acting(demos, args.reps, 10, dt) for dt in (torch.float32, torch.float64))
+    print(f"policy ms per env step (10 copies, 16 batched): float32 "
+          f"{a32['ms_per_env_step_batched16']:.2f}   float64 "
+          f"{a64['ms_per_env_step_batched16']:.2f}   ratio 64/32 "
+          f"{a64['ms_per_env_step_batched16'] / a32['ms_per_env_step_batched16']:.2f}   "
+          f"(alone: {a32['ms_per_action']:.2f} / {a64['ms_per_action']:.2f})")
+    from osil.stacking import policy as P
+
+    rates = {}
+    for dt in (torch.float32, torch.float64):  # one worker: the setting reaches the actor
+        P.ACT_DTYPE = dt
+        rates[dt] = evaluation_rate(demos, args.episodes, 1)
+    P.ACT_DTYPE = torch.float64
+    r32, r64 = rates[torch.float32], rates[torch.float64]
+    print(f"evaluation episodes/s, 1 worker: float32 {r32['episodes_per_s']:.2f}   float64 "
+          f"{r64['episodes_per_s']:.2f}   ratio 64/32 "
+          f"{r64['episodes_per_s'] / r32['episodes_per_s']:.2f}   (policy s {r32['policy_s']:.1f}"
+          f" / {r64['policy_s']:.1f})")
     for call in ("first", "second"):  # second: the 2-worker pool is already running
         e1 = evaluation_rate(demos, args.episodes, 1)
         e2 = evaluation_rate(demos, args.episodes, 2)

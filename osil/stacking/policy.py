@@ -234,8 +234,9 @@ class LearnedPolicy:
         copies: ensemble size K for temporal dropout ("full" conditioning; 1 otherwise).
         seed: seeds the K downsamplings of slot i with ``seed_for(seed, "slot", i)``, unless
             ``seeds`` gives each slot's seed (the evaluation passes one per episode).
-        act_dtype: the precision of the per-step forward (:data:`ACT_DTYPE`: float64, so that
-            batching cannot change an action; the embedding is computed in the network's own).
+        act_dtype: the precision of the per-step forward (None: :data:`ACT_DTYPE`, float64, so
+            that batching cannot change an action; the embedding is computed in the network's
+            own).
 
     :meth:`act` takes the observations of any subset of the slots and returns their actions
     from ONE forward pass; the demonstration embeddings are computed once, here, each on its own
@@ -247,7 +248,7 @@ class LearnedPolicy:
 
     def __init__(self, net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int = 10,
                  seed: int = 0, seeds: Sequence[int] | None = None,
-                 act_dtype: torch.dtype = ACT_DTYPE):
+                 act_dtype: torch.dtype | None = None):
         self.net = net.eval()
         self.device = next(net.parameters()).device
         if seeds is None:
@@ -258,7 +259,7 @@ class LearnedPolicy:
             raise ValueError(f"{len(seeds)} seeds for {len(demos)} demonstrations: pass one "
                              "seed per demonstration slot")
         e = embed_each(net, demos, copies, seeds, self.device)  # exact per demonstration
-        self.act_dtype = act_dtype
+        self.act_dtype = act_dtype = act_dtype or ACT_DTYPE
         self._act_net = (net if act_dtype == next(net.parameters()).dtype
                          else copy.deepcopy(net).to(act_dtype).eval())
         self.embedding = N.DemoEmbedding(e.h.to(act_dtype), e.time_mask, e.block_mask, e.copies)
