@@ -9,11 +9,12 @@ Prints, measured in this run:
 * ms per action with the demonstration embedding cached (10-copy ensemble);
 * policy time per environment step when 16 environments share one forward vs one at a time,
   with the evaluation's 10-copy ensemble (what notebook 03 runs) and with one copy;
-* the cost of acting in float64 (the default, so that batching cannot move an action) against
-  float32: policy time per step at 16 batched environments, and evaluation episodes/s on one
-  worker;
-* evaluation episodes/s end to end (untrained policy: episodes run to the time limit) with 1 and
-  2 worker processes: the first call (2 workers: includes starting the pool) and a second one
+* the cost of acting in float64 (the l2 head's default, so that batching cannot move an
+  action) against float32: policy time per step at 16 batched environments, and evaluation
+  episodes/s on one worker;
+* evaluation episodes/s end to end (untrained discrete-head policy: episodes run to the time
+  limit) with 1 and 2 worker processes: the first call (2 workers: includes starting the pool)
+  and a second one
   (the pool of ``osil.stacking.dataset.worker_pool`` already running, as for every evaluation
   after the first in a notebook).
 
@@ -96,13 +97,12 @@ def acting(demos, reps: int, copies: int = 10, act_dtype=None) -> dict:
             "ms_per_env_step_batched16": 1e3 * batched / 16}
 
 
-def evaluation_rate(demos, episodes: int, workers: int) -> dict:
+def evaluation_rate(demos, episodes: int, workers: int, head: str = "discrete") -> dict:
     from osil.stacking import evaluation as EV
     from osil.stacking.network import StackingNetConfig, StackingPolicyNet
 
     torch.manual_seed(0)
-    net = StackingPolicyNet(StackingNetConfig(D=32, hidden=(128, 128),
-                                              action_head="continuous"))
+    net = StackingPolicyNet(StackingNetConfig(D=32, hidden=(128, 128), action_head=head))
     spec = EV.NetSpec.from_net(net, copies=10)
     eps = EV.make_episodes({"ab_c": demos}, episodes, seed=0)
     _, stats = EV.run_episodes(spec, eps, workers=workers, batch_envs=16)
@@ -122,15 +122,16 @@ def main(argv=None):
     print(f"training samples/s  1 thread {t1:7.1f}   2 threads {t2:7.1f}   ratio 2/1 "
           f"{t2 / t1:.2f}")
     demos = scripted_demos("ab c", 2)
-    for copies in (10, 1):
-        a = acting(demos, args.reps, copies)
+    for copies in (10, 1):  # float32, as the discrete head acts
+        a = acting(demos, args.reps, copies, torch.float32)
         print(f"ms per action (embedding cached, {copies:2d} copies)      "
               f"{a['ms_per_action']:.2f}")
         print(f"policy ms per env step ({copies:2d} copies): alone "
               f"{a['ms_per_env_step_alone']:.2f}   16 batched "
               f"{a['ms_per_env_step_batched16']:.2f}   speed-up "
               f"{a['ms_per_env_step_alone'] / a['ms_per_env_step_batched16']:.1f}x")
-    # acting precision: float64 (the default: batching cannot move an action) against float32
+    # acting precision of the l2 head: float64 (its default: batching cannot move an action)
+    # against float32 (the discrete head's)
     a32, a64 = (acting(demos, args.reps, 10, dt) for dt in (torch.float32, torch.float64))
     print(f"policy ms per env step (10 copies, 16 batched): float32 "
           f"{a32['ms_per_env_step_batched16']:.2f}   float64 "
@@ -140,10 +141,11 @@ def main(argv=None):
     from osil.stacking import policy as P
 
     rates = {}
+    default = dict(P.ACT_DTYPE)
     for dt in (torch.float32, torch.float64):  # one worker: the setting reaches the actor
-        P.ACT_DTYPE = dt
-        rates[dt] = evaluation_rate(demos, args.episodes, 1)
-    P.ACT_DTYPE = torch.float64
+        P.ACT_DTYPE["continuous"] = dt
+        rates[dt] = evaluation_rate(demos, args.episodes, 1, head="continuous")
+    P.ACT_DTYPE.update(default)
     r32, r64 = rates[torch.float32], rates[torch.float64]
     print(f"evaluation episodes/s, 1 worker: float32 {r32['episodes_per_s']:.2f}   float64 "
           f"{r64['episodes_per_s']:.2f}   ratio 64/32 "

@@ -6,8 +6,9 @@
   episode seed alone: the placement, a learned policy's temporal-dropout downsamplings of its
   demonstration (``seed_for(ensemble seed, "episode", episode seed)``), the demonstrator's noise,
   DAgger's expert mixing. So the number of workers and ``batch_envs`` change speed, never the
-  episodes (tested; a learned policy's actions agree to float rounding across lockstep batch
-  compositions, which the greedy discrete head's argmax absorbs).
+  episodes (tested for both heads; a batched forward rounds differently with the batch around
+  a row, so the l2 head acts in float64, ``policy.ACT_DTYPE``, and the discrete head's greedy
+  bin absorbs float32 rounding).
 * Lockstep: a worker keeps up to ``batch_envs`` environments running at once and asks its policy
   for the actions of all of them in ONE call (for a learned policy one network forward); a
   finished environment is refilled with the next episode. Environments are reused per layout

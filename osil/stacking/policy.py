@@ -217,12 +217,14 @@ def embed_each(net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: in
     return N.DemoEmbedding(h, time_mask, block_mask, K)
 
 
-# Acting runs in float64 and rounds the action to float32 at the end. A batched forward's
+# The l2 head acts in float64 and rounds its action to float32 at the end. A batched forward's
 # float32 rounding depends on the batch around a row (how many rows a matrix product has, how
-# far the frames are padded): measured up to ~3e-6 on an l2 action within an episode, which moves
-# that episode. In float64 those differences are ~1e-15, below float32's resolution, so an
-# episode's actions do not depend on which episodes share its lockstep batch or its worker.
-ACT_DTYPE = torch.float64
+# far the frames are padded): measured up to 2.6e-4 on an l2 action within an episode between 1
+# and 8 environments in lockstep, which moves that episode; in float64 the differences are
+# ~1e-15, below float32's resolution. The discrete head's greedy bin absorbs float32 rounding
+# (tested across batching) and keeps float32: float64 acting costs ~1.8x policy time at the
+# paper's network (benchmarks/stacking_policy.py).
+ACT_DTYPE = {"continuous": torch.float64, "discrete": torch.float32}
 
 
 class LearnedPolicy:
@@ -234,9 +236,9 @@ class LearnedPolicy:
         copies: ensemble size K for temporal dropout ("full" conditioning; 1 otherwise).
         seed: seeds the K downsamplings of slot i with ``seed_for(seed, "slot", i)``, unless
             ``seeds`` gives each slot's seed (the evaluation passes one per episode).
-        act_dtype: the precision of the per-step forward (None: :data:`ACT_DTYPE`, float64, so
-            that batching cannot change an action; the embedding is computed in the network's
-            own).
+        act_dtype: the precision of the per-step forward (None: :data:`ACT_DTYPE` of the head:
+            float64 for l2, so that batching cannot change an action; float32 for the discrete
+            head). The embedding is computed in the network's own.
 
     :meth:`act` takes the observations of any subset of the slots and returns their actions
     from ONE forward pass; the demonstration embeddings are computed once, here, each on its own
@@ -259,7 +261,7 @@ class LearnedPolicy:
             raise ValueError(f"{len(seeds)} seeds for {len(demos)} demonstrations: pass one "
                              "seed per demonstration slot")
         e = embed_each(net, demos, copies, seeds, self.device)  # exact per demonstration
-        self.act_dtype = act_dtype = act_dtype or ACT_DTYPE
+        self.act_dtype = act_dtype = act_dtype or ACT_DTYPE[net.config.action_head]
         self._act_net = (net if act_dtype == next(net.parameters()).dtype
                          else copy.deepcopy(net).to(act_dtype).eval())
         self.embedding = N.DemoEmbedding(e.h.to(act_dtype), e.time_mask, e.block_mask, e.copies)
