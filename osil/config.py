@@ -569,7 +569,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # small: sized for ~2 h of notebook 03 on 2 cores: measured 1 h 59.6 min uncached for the
     # committed figures (README, "Wall time"; datasets cached by notebook 01). Measurements
     # behind the sizes (2026-12-13, 1 thread): 69-81 ms per iteration for every conditioning
-    # and head on the <= 2-stage tasks before the network speed-ups of session 4 (~1.3x
+    # and head on the <= 2-stage tasks before later network speed-ups (~1.3x
     # since); BC alone on
     # ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so
     # the old 3000 iterations could not learn. Two processes train side by side (each with two

@@ -30,7 +30,7 @@ import hashlib
 import importlib
 import importlib.metadata
 import inspect
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from functools import lru_cache
 
 import numpy as np
@@ -196,11 +196,6 @@ def code_version(kind: str) -> str:
     return _code_version(CODE[kind])
 
 
-def clear_cache() -> None:
-    """Forget the computed code versions (after editing source in a running process)."""
-    _code_version.cache_clear()
-
-
 def state_digest(state: Mapping[str, object] | object) -> str:
     """sha256 (hex) of a ``state_dict`` (or a module's): every tensor's name, dtype, shape and
     bytes in key order. Two networks share it only if their weights are bit-identical."""
@@ -216,21 +211,4 @@ def state_digest(state: Mapping[str, object] | object) -> str:
         arr = np.ascontiguousarray(arr)
         h.update(f"{key}|{arr.dtype.str}|{arr.shape}\0".encode())
         h.update(arr.tobytes())
-    return h.hexdigest()
-
-
-def demos_digest(demos: Mapping[str, Iterable[object]]) -> str:
-    """sha256 (hex) of in-memory demonstrations (``{task: [Demo]}``): every array and attribute,
-    in task and demonstration order (for data that has no file key, e.g. in tests)."""
-    h = hashlib.sha256()
-    for task in sorted(demos):
-        h.update(f"task {task}\0".encode())
-        for d in demos[task]:
-            for group, arrays in (("obs", d.obs), ("extras", d.extras),
-                                  ("actions", {"": d.actions})):
-                for key in sorted(arrays):
-                    arr = np.ascontiguousarray(arrays[key])
-                    h.update(f"{group}/{key}|{arr.dtype.str}|{arr.shape}\0".encode())
-                    h.update(arr.tobytes())
-            h.update(repr(sorted(d.attrs.items())).encode())
     return h.hexdigest()

@@ -144,10 +144,10 @@ def run_key(cfg: StackingConfig) -> dict:
     """What determines a run's checkpoints, rollouts and evaluations (``osil.provenance``): the
     training fields, the data's key (its config and code) and the learning code's version."""
     dcfg = load_config("stacking_data", cfg.data_scale)
+    fields = config_dict(cfg)
     # torch_threads and the device: a reduction's float rounding depends on how many threads
     # split it, and CUDA kernels round differently from CPU ones
-    return {"train": {k: config_dict(cfg)[k] for k in (*_TRAIN_FIELDS, "ema_decay",
-                                                        "torch_threads")},
+    return {"train": {k: fields[k] for k in (*_TRAIN_FIELDS, "ema_decay", "torch_threads")},
             "device": training_device(), "data": data_key(dcfg),
             "code": code_version("stacking_policy")}
 
