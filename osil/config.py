@@ -235,20 +235,23 @@ class StackingDataConfig:
 
     split_seed: int = 0
     """Seed of the 140 training / 43 test layout split (``osil.stacking.layouts``)."""
-    train_max_stages: int = 3
+    train_max_stages: int = 7
     """Collect training demonstrations for the training layouts with at most this many stages
     (7 covers them all)."""
-    test_max_stages: int = 2
+    test_max_stages: int = 8
     """Collect held-out demonstrations for the test layouts with at most this many stages
     (8 covers them all)."""
     layouts_per_stage: int = 0
     """If > 0, at most this many layouts per stage count and split (0: all of them)."""
-    demos_per_task: int = 40
+    demos_per_task: int = 30
     """Successful training demonstrations per training layout (the paper: 1000; >= 2: training
-    pairs one with another)."""
-    test_demos_per_task: int = 20
+    pairs one with another). ``small`` keeps all 140 training layouts with 30 each rather than
+    fewer layouts with more: generalising to the test layouts needs many layouts, and 30 x 140
+    demonstrations are collected in ~20 min on 2 cores."""
+    test_demos_per_task: int = 12
     """Successful demonstrations per layout held out for evaluation (conditioning on unseen
-    demonstrations), for training and test layouts alike."""
+    demonstrations), for training and test layouts alike (an evaluation with more episodes per
+    layout cycles through them, each episode from its own initial state)."""
     noise_std: float = 0.1
     """Std of the Gaussian noise injected into the demonstrator's actions (in [-1, 1])."""
     bins: tuple[int, ...] = (21, 21, 21, 2)
