@@ -342,6 +342,29 @@ def _particle_presets() -> dict[str, ParticleConfig]:
 register("particle", ParticleConfig, _particle_presets())
 
 
+def _particle_budget_presets() -> dict[str, ParticleConfig]:
+    # The plain LSTM's budget curve (notebook 05): the paper's 1000 demonstrations per task and
+    # 50k iterations at N = 4, 7, 10, a curve point of 100 episodes per split every 2 500
+    # iterations; the rest as small's particle preset (demo_stride 5 included: the paper's
+    # stride 1 costs ~5x per iteration, and paper scale uses it).
+    particle = _particle_presets()
+    small = dataclasses.replace(
+        particle["small"], landmarks=(4, 7, 10), architectures=("plain_lstm",),
+        demos_per_task=1000, iterations_plain_lstm=50_000, iterations_per_epoch=50,
+        eval_every_epochs=50, curve_episodes=100, eval_episodes=100,
+    )
+    ci = dataclasses.replace(
+        particle["ci"], landmarks=(2, 4), architectures=("plain_lstm",), demos_per_task=20,
+        iterations_plain_lstm=60, iterations_per_epoch=10, eval_every_epochs=2,
+        curve_episodes=10,
+    )
+    paper = dataclasses.replace(small, demo_stride=1, test_demos_per_task=100)
+    return {"ci": ci, "small": small, "paper": paper}
+
+
+register("particle_budget", ParticleConfig, _particle_budget_presets())
+
+
 def _stacking_data_presets() -> dict[str, StackingDataConfig]:
     small = StackingDataConfig()
     ci = dataclasses.replace(
