@@ -6,6 +6,11 @@ Prints, measured in this run:
 
 * training samples/s (T=50 downsampled steps, 10 blocks, 64 observations over 8
   demonstrations, paper-size network D=64) at 1 and 2 torch threads;
+* training samples/s on real demonstrations of mixed lengths (scripted, ``--mixed-demos`` per
+  layout, two training layouts of every stage count 1-7) through the real sampler, collation,
+  temporal dropout and loss at the ``small`` preset's network and batch (1 thread), with and
+  without length-grouped batches (``batch_grouping``) and a cap on the frames kept per stage
+  (``max_frames_per_stage``), with the frames each batch pads to;
 * ms per action with the demonstration embedding cached (10-copy ensemble);
 * policy time per environment step when 16 environments share one forward vs one at a time,
   with the evaluation's 10-copy ensemble (what notebook 03 runs) and with one copy;
@@ -58,6 +63,81 @@ def training_rate(threads: int, iters: int) -> float:
     for _ in range(iters):
         step()
     return B * K * iters / (time.perf_counter() - tic)
+
+
+def mixed_length_demos(per_layout: int, layouts_per_stage: int = 2) -> dict:
+    """``{task: [Demo]}``: noisy scripted demonstrations (as collected) of the first
+    ``layouts_per_stage`` training layouts of every stage count 1-7."""
+    import numpy as np
+
+    from osil.config import load_config, seed_for
+    from osil.stacking.dataset import episode_to_demo, task_name, task_set
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    noise = load_config("stacking_data", "small").noise_std
+    out = {}
+    for stages in range(1, 8):
+        lays = [lay for lay in task_set()["train"] if lay.num_stages == stages]
+        for lay in lays[:layouts_per_stage]:
+            rng = np.random.default_rng(seed_for(0, "benchmark", str(lay)))
+            env = load(str(lay), seed=rng)
+            policy = ScriptedPolicy.for_env(env, noise_std=noise, rng=rng)
+            demos = []
+            while len(demos) < per_layout:
+                ep = run_episode(env, policy, rng)
+                if ep["success"]:  # the labels' values do not change the speed
+                    demos.append(episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"]))
+            out[task_name(lay)] = demos
+    return out
+
+
+def mixed_length_rate(demos: dict, grouping: str, max_per_stage: int, iters: int) -> dict:
+    """Samples/s (1 thread) of ``small``'s full-demonstration training on ``demos``, and the
+    mean frames a batch's demonstrations are padded to (after temporal dropout)."""
+    import dataclasses
+
+    import numpy as np
+
+    from osil.config import load_config
+    from osil.nn.weightnorm import data_dependent_init
+    from osil.stacking import experiment as X
+    from osil.stacking.network import StackingPolicyNet
+    from osil.stacking.policy import PairSampler, loss_fn, make_batch_fn
+
+    set_torch_threads(1)
+    torch.manual_seed(0)
+    cfg = dataclasses.replace(load_config("stacking", "small"), batch_grouping=grouping,
+                              max_frames_per_stage=max_per_stage)
+    net = StackingPolicyNet(X.net_config(cfg, "bc"))
+    sampler = PairSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo, grouping=grouping)
+    batch_fn = make_batch_fn(sampler)
+    rng = np.random.default_rng(0)
+    b = batch_fn(rng)
+    data_dependent_init(net, b.demo, b.obs, b.demo_index,
+                        generator=torch.Generator().manual_seed(0), stage_ends=b.stage_ends)
+    opt = torch.optim.Adamax(net.parameters(), lr=1e-3, foreach=True)  # as osil.train.Trainer
+    frames, real = [], []
+
+    def step():
+        batch = batch_fn(rng)
+        g = torch.Generator().manual_seed(batch.seed)
+        kept = net.prepare_demo(batch.demo, g, stage_ends=batch.stage_ends)
+        frames.append(kept.mask.shape[1])
+        real.append(float(kept.mask.sum(1).float().mean()))
+        loss = loss_fn(net, batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    step()
+    frames.clear(), real.clear()
+    tic = time.perf_counter()
+    for _ in range(iters):
+        step()
+    seconds = time.perf_counter() - tic
+    return {"samples_per_s": cfg.batch_tasks * cfg.pairs_per_demo * iters / seconds,
+            "padded_frames": float(np.mean(frames)), "real_frames": float(np.mean(real))}
 
 
 def scripted_demos(layout: str, n: int):
@@ -115,7 +195,27 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=20, help="timed acting calls")
     p.add_argument("--episodes", type=int, default=256,
                    help="evaluation episodes (enough to amortise worker start-up)")
+    p.add_argument("--mixed-demos", type=int, default=3,
+                   help="demonstrations per layout for the mixed-length training rates")
+    p.add_argument("--mixed-iters", type=int, default=40,
+                   help="timed iterations per mixed-length setting")
+    p.add_argument("--only-mixed", action="store_true", help="only the mixed-length rates")
     args = p.parse_args(argv)
+
+    demos = mixed_length_demos(args.mixed_demos)
+    base = None
+    print(f"mixed-length training ({len(demos)} layouts of 1-7 stages, {args.mixed_demos} "
+          "demonstrations each; small's network and batch, 1 thread):")
+    for grouping, cap in [("none", 0), ("stages", 0), ("none", 8), ("stages", 8),
+                          ("stages", 5)]:
+        r = mixed_length_rate(demos, grouping, cap, args.mixed_iters)
+        base = base or r["samples_per_s"]
+        print(f"  batch_grouping={grouping:6s} max_frames_per_stage={cap}  "
+              f"{r['samples_per_s']:7.1f} samples/s  ({r['samples_per_s'] / base:.2f}x)   "
+              f"frames per demonstration: {r['real_frames']:5.1f} kept, padded to "
+              f"{r['padded_frames']:5.1f}")
+    if args.only_mixed:
+        return
 
     t1 = training_rate(1, args.iters)
     t2 = training_rate(2, args.iters)

@@ -11,7 +11,9 @@ largest training task (most blocks, then most stages):
 * training samples/s of the scale's network for each conditioning and head it trains, on a batch
   of ``batch_tasks`` demonstrations as long as the longest of ``--demos`` noisy demonstrations
   of that task (a batch is padded to its longest member and most blocks; with many tasks per
-  batch it nearly always holds a long one);
+  batch it nearly always holds a long one); with ``batch_grouping = "stages"``, once per stage
+  count (that many stages' worth of the same steps per stage, the count's most blocks) and
+  averaged over the counts' shares of the batches;
 * seconds per environment step with each policy acting (its ensemble, ``batch_envs``
   environments in lockstep, untrained so that every episode runs to its time limit), and with
   the scripted demonstrator (the Demo row; collection: one environment, as a collection job),
@@ -101,6 +103,19 @@ def training_rate(cfg, method: str, T: int, N: int, stages: int) -> float:
     return B * K * _TIMED / (time.perf_counter() - tic)
 
 
+def _stage_groups(cfg) -> dict[int, tuple[int, float]]:
+    """``{stages: (most blocks, share of batches)}`` of the training tasks under
+    ``batch_grouping = "stages"`` (a stage count fills a batch in proportion to its tasks)."""
+    from osil.stacking.experiment import task_layouts
+
+    train = task_layouts(cfg)["train"]
+    out = {}
+    for s in sorted({lay.num_stages for lay in train}):
+        lays = [lay for lay in train if lay.num_stages == s]
+        out[s] = (max(lay.num_blocks for lay in lays), len(lays) / len(train))
+    return out
+
+
 def seconds_per_step(cfg, spec, layout, demo, one_stage: bool = True, record: bool = False,
                      expert_beta: float = 0.0) -> tuple[float, float]:
     """Seconds per environment step of ``batch_envs`` episodes (one-stage ones by default) in
@@ -147,8 +162,18 @@ def main(argv=None):
     methods = X.resolve_methods(cfg, cfg.methods)
     stems = {X._stem(cfg, m): m for m in methods}  # one method per training run
     rate, step_s, roll_s = {}, {}, {}
+    groups = _stage_groups(cfg) if cfg.batch_grouping == "stages" else None
     for stem, m in stems.items():
-        rate[stem] = training_rate(cfg, m, T, N, S)
+        if groups is None:
+            rate[stem] = training_rate(cfg, m, T, N, S)
+        else:  # a batch of one stage count: pad to that count's longest, most blocks
+            per = {s: training_rate(cfg, m, int(round(per_stage * s * max(lengths) /
+                                                      np.mean(lengths))) + 1, n, s)
+                   for s, (n, _) in groups.items()}
+            share = {s: p for s, (_, p) in groups.items()}
+            rate[stem] = 1.0 / sum(share[s] / per[s] for s in per)  # time-weighted mean
+            print(f"  {stem:22s} training by stage count (samples/s): " + ", ".join(
+                f"{s}: {per[s]:.0f}" for s in sorted(per)) + f" -> {rate[stem]:.1f} overall")
         nc = X.net_config(cfg, m)
         net = StackingPolicyNet(nc).eval()
         copies = cfg.ensemble if nc.conditioning == "full" else 1

@@ -446,20 +446,18 @@ class StackingConfig:
 
     data_scale: str = "small"
     """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
-    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state", "bc_continuous",
-                                "dagger_continuous", "snapshot_bc", "final_state_bc")
-    """Variants: ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
+    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state")
+    """Variants (default: the paper's four; the Demo policy is always evaluated): ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
     ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger), all four with
     ``action_head``; ``bc_continuous`` / ``dagger_continuous`` and ``bc_discrete`` /
     ``dagger_discrete`` (``bc`` / ``dagger`` with the l2 / the cross-entropy head whatever
     ``action_head`` says: the measurement behind the default head), ``snapshot_bc`` /
     ``final_state_bc`` (the BC pre-training of ``snapshot`` / ``final_state`` evaluated on its
     own; no extra training). A pinned method of the default head listed beside ``bc`` /
-    ``dagger`` is swapped for the other head's (``experiment.resolve_methods``), so the default
-    list compares the two heads whichever ``action_head`` is set."""
+    ``dagger`` is swapped for the other head's (``experiment.resolve_methods``), so a list
+    meant as a head comparison compares the two heads whichever ``action_head`` is set."""
     max_stages: int | None = None
-    """Train and evaluate only on the data's tasks with at most this many stages (None: all).
-    The ``small`` preset uses 2 so that its budget is spent on the stage counts it can learn."""
+    """Train and evaluate only on the data's tasks with at most this many stages (None: all)."""
     D: int = 32
     """Per-block embedding size of the demonstration and context networks (paper: 64)."""
     heads: int = 2
@@ -484,8 +482,19 @@ class StackingConfig:
     full-demonstration variants read it). The ``small`` preset uses 0.8: our demonstrations are
     recorded at the control rate (~50 steps a stage), where 0.95 keeps 3 frames of a one-stage
     demonstration (0.8 keeps 10)."""
+    max_frames_per_stage: int = 0
+    """If > 0, temporal dropout keeps at most this many frames of each stage: stage ``s`` keeps
+    ``min(ceil(L_s (1 - dropout_p)), max_frames_per_stage)`` of its ``L_s`` steps, drawn within
+    the stage, so that the frames (and the cost) of a demonstration grow with its stages, not
+    with how finely it was recorded. 0 = the paper's rule over the whole demonstration."""
     batch_tasks: int = 8
     """Conditioning demonstrations (tasks drawn with replacement) per batch."""
+    batch_grouping: str = "none"
+    """``none``: a batch's tasks are drawn uniformly with replacement (the paper); ``stages``:
+    all tasks of a batch share their number of stages (a stage count is drawn in proportion to
+    its tasks, then tasks uniformly within it: every task keeps its chance per draw, only
+    which tasks share a batch changes). A batch is padded to its longest demonstration, so
+    mixing 1- and 7-stage tasks spends most of the compute on padding."""
     pairs_per_demo: int = 8
     """Observation-action pairs per conditioning demonstration (from another trajectory)."""
     bc_iterations: int = 3000
@@ -518,11 +527,22 @@ class StackingConfig:
     """Stage-wise evaluation (appendix B.5, Figure 7) every this many epochs (0: never)."""
     stagewise_episodes: int = 2
     """Stage-wise episodes per training task and stage at each evaluation point."""
+    stagewise_episodes_per_stage: int = 0
+    """If > 0, replaces ``stagewise_episodes``: at each point, this many one-stage episodes per
+    stage index, spread round-robin over the training tasks that have that stage (with 140
+    tasks, two per task and stage would be 1 150 episodes a point)."""
     ensemble: int = 10
     """K downsampled copies of the demonstration whose predictions are averaged (full)."""
     eval_episodes_per_task: int = 10
     """Evaluation episodes per task, each conditioned on a different held-out demonstration
     (cycled when the task has fewer; the paper: 100)."""
+    eval_min_episodes_per_cell: int = 0
+    """At least this many final-evaluation episodes per cell (split x number of stages): a task
+    gets ``max(eval_episodes_per_task, ceil(this / tasks in its cell))`` episodes, so that
+    cells of few layouts (3 test layouts of 8 stages) still get their count. 0: off."""
+    round_eval_min_episodes_per_cell: int = 0
+    """The same minimum for the evaluations of the DAgger rounds before the last (with
+    ``round_eval_episodes_per_task``). 0: off."""
     round_eval_episodes_per_task: int | None = None
     """Episodes per task of the evaluations of the DAgger rounds before the last (the "success
     by round" table, ``eval_dagger_rounds``); None: ``eval_episodes_per_task``. Fewer make the
@@ -566,6 +586,8 @@ class StackingConfig:
         _choice(self, "action_head", ("discrete", "continuous"))
         _bins(self)
         _float(self, "dropout_p", min=0.0, max=1.0, max_open=True)  # 1 would keep no step
+        _int(self, "max_frames_per_stage", 0)
+        _choice(self, "batch_grouping", ("none", "stages"))
         for name in ("batch_tasks", "pairs_per_demo", "bc_iterations"):
             _int(self, name, 1)
         _int(self, "dagger_rounds", 0)  # 0: the DAgger methods are their BC pre-training
@@ -578,6 +600,9 @@ class StackingConfig:
         _int(self, "stagewise_every_epochs", 0)
         for name in ("stagewise_episodes", "ensemble", "eval_episodes_per_task"):
             _int(self, name, 1)
+        for name in ("stagewise_episodes_per_stage", "eval_min_episodes_per_cell",
+                     "round_eval_min_episodes_per_cell"):
+            _int(self, name, 0)
         _optional_int(self, "round_eval_episodes_per_task", 1, "eval_episodes_per_task")
         for name in ("eval_workers", "train_workers", "batch_envs", "torch_threads"):
             _int(self, name, 1)
@@ -592,54 +617,43 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: sized for ~2 h of notebook 03 on 2 cores: measured 1 h 59.6 min uncached for the
-    # committed figures (README, "Wall time"; datasets cached by notebook 01). Measurements
-    # behind the sizes (2026-12-13, 1 thread): 69-81 ms per iteration for every conditioning
-    # and head on the <= 2-stage tasks before later network speed-ups (~1.3x
-    # since); BC alone on
-    # ten 1-stage layouts reached 0/32 at 4.9k, 12/32 at 15.8k, 19/32 at 20.9k iterations, so
-    # the old 3000 iterations could not learn. Two processes train side by side (each with two
-    # of the four training runs: full l2, full CE, Snapshot, Final state); evaluations use 20
-    # episodes per task (>= 100 per stage count and split; 2-19 min per policy on one worker,
-    # the longest for policies that fail). DAgger rounds of 5k iterations (5-16 min each with
-    # their rollouts). Temporal dropout 0.8, not the paper's 0.95 (see dropout_p): BC on the
-    # full demonstration at 15k iterations, stage-wise success (n = 60 stage-1 / 40 stage-2
-    # episodes), loss: p = 0.95 27% / 0%, 0.265; p = 0.8 82% / 15%, 0.161.
-    # Weight averaging (ema_decay 0.999) because single end-of-round checkpoints swing by tens
-    # of points: l2 BC from 15k to 30k iterations, stage-wise stage 2 (n = 40) every 2.5k,
-    # average against last iterate: 30/20, 50/42.5, 55/57.5, 80/42.5, 67.5/57.5, 67.5/60.
-    # Three DAgger rounds, not two: with the CE head and the average, the full-demonstration
-    # DAGGER after rounds 1 / 2 / 3 (train 1 stage n = 200 / train 2 stages n = 400 / test 2
-    # stages n = 120): 96.5 / 49.2 / 53.3%, 99.5 / 75.5 / 86.7%, 100 / 91.8 / 95.0%; the third
-    # round (rollouts 1-2 min, 5k iterations, evaluation ~5 min) is what meets the 80% aim.
-    # Toward the ~2 h (measured 2026-12-13 on a quiet machine, one worker, the committed
-    # policies): a stage-wise evaluation point costs 43-47 s (100 episodes), so every 25 epochs
-    # spent ~18 min per process (24 points); every 50 halves it. An evaluation of 720 episodes
-    # costs ~4-6.5 min, so the rounds before the last (4 per process, "success by round") are
-    # evaluated on 5 episodes per task (~1-1.5 min each) and the final policies on 20.
+    # small: every stage count (1-7 train, 2-8 test) within ~2.5 h of notebook 03 on 2 cores
+    # (uncached, datasets cached by notebook 01); priced by benchmarks/stacking_workload.py,
+    # the measurements behind each choice are in the README ("Block stacking at small").
+    # - batch_grouping + max_frames_per_stage: the training levers for long demonstrations
+    #   (batches of one stage count pad little; at most 8 frames a stage, where p = 0.8 alone
+    #   keeps ~11 of a ~55-step stage); benchmarks/stacking_policy.py measures both.
+    # - dropout_p 0.8, not 0.95: demonstrations at the control rate (~50 steps a stage); 0.95
+    #   keeps ~3 frames a stage, and BC learned far worse with it (README).
+    # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
+    # - evaluation: >= 100 episodes per (split, stage count) cell, each task its share
+    #   (3 test layouts of 8 stages get 34 each); the round before the last on >= 30.
+    # - stage-wise points: 20 one-stage episodes per stage index (not per task and stage:
+    #   1 150 episodes a point with 140 tasks).
     small = StackingConfig(
-        max_stages=2, bc_iterations=15_000, dagger_rounds=3, dagger_iterations=5_000,
-        stagewise_every_epochs=50, eval_episodes_per_task=20, round_eval_episodes_per_task=5,
-        train_workers=2, dropout_p=0.8, ema_decay=0.999,
+        bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
+        dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
+        eval_episodes_per_task=1, eval_min_episodes_per_cell=100,
+        round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
+        train_workers=2, dropout_p=0.8, max_frames_per_stage=8, batch_grouping="stages",
+        ema_decay=0.999,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
         bc_iterations=40, dagger_rounds=1, dagger_episodes_per_task=2, dagger_iterations=20,
         iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
         eval_episodes_per_task=2, round_eval_episodes_per_task=None, eval_workers=1,
-        batch_envs=8, max_stages=None,
+        eval_min_episodes_per_cell=5, round_eval_min_episodes_per_cell=0,
+        stagewise_episodes_per_stage=0, max_frames_per_stage=3, batch_envs=8,
         train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
     )
-    # paper: from the dataclass defaults (the paper's choices: temporal dropout 0.95, the last
-    # iterate, all stages), not from small, so that small's budget choices (p = 0.8, weight
-    # averaging, <= 2 stages) do not leak in. The rounds before the last are evaluated on 5
-    # episodes per task (915 per round and method) rather than 100 (18 300): the paper reports
-    # no by-round table, and at 100 those would be 16 evaluations of 18 300 episodes each.
-    # Stage-wise points every 5 000 iterations with 4 episodes per (task, stage): 40 points per
-    # training run of 2 300 one-stage episodes each (560 on stage 1). Every 2 000 with 10, as
-    # before, priced by benchmarks/stacking_workload.py (2026-12-13, one core, episodes at their
-    # time limit): 361 CPU-h of stage-wise episodes against 218 CPU-h of training on CPU and
-    # 105 of final evaluations, 144 CPU-h in the full-demonstration run alone.
+    # paper: from the dataclass defaults (the paper's choices: temporal dropout 0.95 over the
+    # whole demonstration, uniformly drawn batches, the last iterate, all stages), not from
+    # small, so that small's budget choices do not leak in. The rounds before the last get 5
+    # episodes per task (the paper reports no by-round table; 100 would be 16 evaluations of
+    # 18 300 episodes); stage-wise points every 5 000 iterations with 4 episodes per (task,
+    # stage), priced by benchmarks/stacking_workload.py (stage-wise points cost more CPU than
+    # training at finer settings).
     paper = dataclasses.replace(
         StackingConfig(), data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64,
         bc_iterations=100_000, dagger_rounds=5, dagger_episodes_per_task=20,

@@ -48,3 +48,15 @@ def wilson_interval(successes: int, n: int, z: float = _Z95) -> tuple[float, flo
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def difference_interval(a: Rate, b: Rate, z: float = _Z95) -> tuple[float, float]:
+    """95% interval of ``a.rate - b.rate`` for two independent rates: Newcombe's hybrid score
+    interval (method 10 of Newcombe 1998), built from the two Wilson intervals; ``(nan, nan)``
+    when either has no episodes."""
+    if not a.n or not b.n:
+        return (float("nan"), float("nan"))
+    (l1, u1), (l2, u2) = wilson_interval(a.successes, a.n, z), wilson_interval(b.successes, b.n, z)
+    d = a.rate - b.rate
+    return (d - math.sqrt((a.rate - l1) ** 2 + (u2 - b.rate) ** 2),
+            d + math.sqrt((u1 - a.rate) ** 2 + (b.rate - l2) ** 2))

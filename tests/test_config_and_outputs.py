@@ -31,12 +31,13 @@ def test_bad_scale_field_and_landmarks():
 
 def test_paper_stacking_preset_takes_none_of_smalls_budget_choices():
     """`paper` keeps the paper's recipe (the dataclass defaults) where `small` trades it for
-    budget: temporal dropout 0.95, the last iterate (no weight averaging), every stage."""
+    budget: temporal dropout 0.95 over the whole demonstration, uniformly drawn batches, the
+    last iterate (no weight averaging)."""
     from osil.config import StackingConfig
 
     paper, small, default = (load_config("stacking", "paper"), load_config("stacking", "small"),
                              StackingConfig())
-    for name in ("dropout_p", "ema_decay", "max_stages"):
+    for name in ("dropout_p", "ema_decay", "max_frames_per_stage", "batch_grouping"):
         assert getattr(paper, name) == getattr(default, name) != getattr(small, name), name
 
 

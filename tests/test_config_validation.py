@@ -207,7 +207,9 @@ def test_valid_overrides_still_work_and_are_normalised():
                         dagger_beta=1.0, ema_decay=0.0, stagewise_every_epochs=0,
                         eval_dagger_rounds=False)
     assert cfg == plain and config_hash(cfg) == config_hash(plain)
-    assert load_config("stacking", "small", max_stages=None).max_stages == 2  # None = keep
+    small = load_config("stacking", "small")
+    assert small.dropout_p != StackingConfig().dropout_p
+    assert load_config("stacking", "small", dropout_p=None) == small  # None = keep
     assert StackingConfig(max_stages=None, round_eval_episodes_per_task=None).max_stages is None
 
     p = load_config("particle", "ci", landmarks=[3, np.int32(10)], demos_per_task=2,

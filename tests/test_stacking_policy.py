@@ -365,8 +365,9 @@ def test_loss_fn_weights_grip_switching_samples():
 def test_training_groups_keep_a_shared_pretraining_together():
     from osil.config import load_config
 
-    cfg = load_config("stacking", "small")
-    methods = list(cfg.methods)
+    methods = ["bc", "dagger", "snapshot", "final_state", "bc_continuous", "dagger_continuous",
+               "snapshot_bc", "final_state_bc"]
+    cfg = load_config("stacking", "small", methods=methods)
     for n in (1, 2, 3, 10):
         groups = X.training_groups(cfg, methods, n)
         assert sorted(m for g in groups for m in g) == sorted(methods)  # each exactly once
@@ -502,13 +503,15 @@ def test_only_the_full_demonstration_reads_the_temporal_dropout_rate(conditionin
     # Final state and Snapshot train to the same weights whatever dropout_p says (so their
     # checkpoints stay valid when only the full-demonstration dropout rate changes); full does not.
     demos = fake_tasks()
-    states = []
-    for p in (0.95, 0.5):
-        tr = _trainer(net_for(demos, conditioning=conditioning, dropout_p=p), demos)
-        tr.fit(5, progress=False)
-        states.append(tr.model.state_dict())
-    same = all(torch.equal(states[0][k], states[1][k]) for k in states[0])
-    assert same == (conditioning != "full")
+    for a, b in [({"dropout_p": 0.95}, {"dropout_p": 0.5}),
+                 ({"dropout_p": 0.5}, {"dropout_p": 0.5, "max_frames_per_stage": 1})]:
+        states = []
+        for kw in (a, b):
+            tr = _trainer(net_for(demos, conditioning=conditioning, **kw), demos)
+            tr.fit(5, progress=False)
+            states.append(tr.model.state_dict())
+        same = all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+        assert same == (conditioning != "full"), (a, b)
 
 
 def test_a_changed_labeller_or_beta_renames_the_dagger_rounds_but_keeps_the_bc_pretraining(
@@ -610,8 +613,12 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
                                   again[cols].reset_index(drop=True))
     # the rounds between get round_eval_episodes_per_task episodes per task, the last round
     # eval_episodes_per_task
-    per_task = r.groupby(["round", "task"]).size().groupby("round").max()
-    assert per_task[1] == 1 and per_task[2] == cfg.eval_episodes_per_task == 2
+    per_task = r.groupby(["round", "task"]).size()
+    assert (per_task[1] == 1).all()
+    final = X.eval_episodes(cfg, data)  # eval_episodes_per_task, raised to fill each cell
+    assert per_task[2].to_dict() == final and max(final.values()) > cfg.eval_episodes_per_task
+    cells = r[r["round"] == 2].groupby(["split", "stages"]).size()
+    assert (cells >= cfg.eval_min_episodes_per_cell).all()
     _check_workload(cfg, res)
 
 
@@ -648,7 +655,8 @@ def test_resolve_methods_keeps_the_head_comparison_whichever_head_is_the_default
 
     from osil.config import load_config
 
-    cfg = load_config("stacking", "small")
+    cfg = load_config("stacking", "small", methods=[
+        "bc", "dagger", "snapshot", "final_state", "bc_continuous", "dagger_continuous"])
     assert cfg.action_head == "discrete"
     assert X.resolve_methods(cfg, cfg.methods) == list(cfg.methods)  # nothing to swap
     l2 = dataclasses.replace(cfg, action_head="continuous")

@@ -15,7 +15,7 @@ Interface between the data side and the method side:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -49,6 +49,11 @@ class PairedSampler:
         pad: zero-pad observation arrays to a common shape (tasks with different numbers of
             blocks); the padded entries are the method side's to mask.
         obs_keys: the observation keys to gather (default: all of them).
+        groups: ``{task: group}`` (any hashable, e.g. the task's number of stages): each batch
+            then draws all its tasks from one group, chosen with probability proportional to
+            its number of tasks, then tasks uniformly within it. Every task keeps the plain
+            sampler's chance ``1 / len(demos)`` at every slot of a batch; only which tasks share
+            a batch changes (similar lengths pad less). ``None``: the plain sampler.
     """
 
     def __init__(
@@ -61,6 +66,7 @@ class PairedSampler:
         extra: Mapping[str, Sequence[Demo]] | None = None,
         pad: bool = False,
         obs_keys: Sequence[str] | None = None,
+        groups: Mapping[str, Hashable] | None = None,
     ):
         short = [t for t, d in demos.items() if len(d) < 2]
         if short:
@@ -79,6 +85,20 @@ class PairedSampler:
         self.extra = {t: list(v) for t, v in (extra or {}).items() if len(v)}
         self.pad = pad
         self.obs_keys = tuple(obs_keys) if obs_keys is not None else None
+        self.group_members: list[np.ndarray] | None = None  # task indices per group
+        self.group_p: np.ndarray | None = None  # a group's chance to fill a batch
+        if groups is not None:
+            missing = [t for t in self.tasks if t not in groups]
+            if missing:
+                raise ValueError(f"groups has no group for tasks {missing[:5]}: give every task "
+                                 "of demos a group (or pass groups=None)")
+            by: dict = {}
+            for i, t in enumerate(self.tasks):
+                by.setdefault(groups[t], []).append(i)
+            order = sorted(by, key=repr)  # a fixed order whatever the mapping's
+            self.group_members = [np.asarray(by[g]) for g in order]
+            sizes = np.array([len(m) for m in self.group_members], float)
+            self.group_p = sizes / sizes.sum()
 
     def _stack(self, arrays: list[np.ndarray]) -> np.ndarray:
         if not self.pad:
@@ -96,7 +116,12 @@ class PairedSampler:
         if rng is None:
             raise ValueError("PairedSampler.sample needs a generator: pass rng here or at init")
         B, K = self.batch_tasks, self.pairs_per_demo
-        task_ids = rng.integers(len(self.tasks), size=B)
+        if self.group_members is None:
+            task_ids = rng.integers(len(self.tasks), size=B)
+        else:
+            members = self.group_members[int(rng.choice(len(self.group_members),
+                                                        p=self.group_p))]
+            task_ids = members[rng.integers(len(members), size=B)]
         tasks, cond, pairs = [], [], []
         for t in task_ids:
             task = self.tasks[t]

@@ -375,20 +375,23 @@ def run_episodes_in_parts(spec, episodes: list[dict], parts_dir: str | Path | No
 
 def make_episodes(
     demos: Mapping[str, Sequence[StoredDemo]],
-    episodes_per_task: int,
+    episodes_per_task: int | Mapping[str, int],
     seed: int,
     split_of: Mapping[str, str] | None = None,
     start_stages: str | int = 0,
     one_stage: bool = False,
 ) -> list[dict]:
-    """Episode specs: per task ``episodes_per_task`` configurations, episode ``e`` conditioned on
-    demonstration ``e mod n``. ``start_stages="all"``: one set per stage start ``k``."""
+    """Episode specs: per task ``episodes_per_task`` configurations (an int, or one count per
+    task), episode ``e`` conditioned on demonstration ``e mod n``. ``start_stages="all"``: one
+    set per stage start ``k``. An episode's seed depends on its task, ``e`` and ``k`` only."""
     out = []
     for task in sorted(demos):
         lay = layout_of(task)
         ks = range(lay.num_stages) if start_stages == "all" else [int(start_stages)]
+        count = (episodes_per_task if isinstance(episodes_per_task, int)
+                 else int(episodes_per_task.get(task, 0)))
         for k in ks:
-            for e in range(episodes_per_task):
+            for e in range(count):
                 d = demos[task][e % len(demos[task])]
                 out.append({
                     "task": task, "layout": str(lay), "stages": lay.num_stages,
@@ -400,11 +403,45 @@ def make_episodes(
     return out
 
 
-def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]], episodes_per_task: int, seed: int,
+def episodes_per_cell(tasks: Sequence[str], per_task: int, min_per_cell: int,
+                      split_of: Mapping[str, str] | None = None) -> dict[str, int]:
+    """Episodes per task so that every cell (split x number of stages) gets at least
+    ``min_per_cell``: ``max(per_task, ceil(min_per_cell / tasks in the cell))`` each."""
+    cell_of = {t: ((split_of or {}).get(t, "train"), layout_of(t).num_stages) for t in tasks}
+    size: dict = {}
+    for c in cell_of.values():
+        size[c] = size.get(c, 0) + 1
+    return {t: max(per_task, -(-min_per_cell // size[c])) for t, c in sorted(cell_of.items())}
+
+
+def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int, seed: int
+                       ) -> list[dict]:
+    """One-stage episode specs: for each stage index ``k+1``, ``per_stage`` episodes spread
+    round-robin over the tasks (sorted) that have that stage; the ``j``-th episode of a task at
+    that stage is :func:`make_episodes`'s episode ``j`` (same seed and demonstration)."""
+    by_stage: dict[int, list[str]] = {}
+    for task in sorted(demos):
+        for k in range(layout_of(task).num_stages):
+            by_stage.setdefault(k, []).append(task)
+    counts: dict[tuple[str, int], int] = {}
+    for k, tasks in by_stage.items():
+        for i in range(per_stage):
+            key = (tasks[i % len(tasks)], k)
+            counts[key] = counts.get(key, 0) + 1
+    out = []
+    for ep in make_episodes(demos, per_stage, seed, start_stages="all", one_stage=True):
+        if ep["episode"] < counts.get((ep["task"], ep["start_stage"]), 0):
+            out.append(ep)
+    return out
+
+
+def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]],
+             episodes_per_task: int | Mapping[str, int], seed: int,
              split_of: Mapping[str, str] | None = None, *, workers: int = 1,
              batch_envs: int = 16, progress: bool = False,
              parts_dir: str | Path | None = None) -> pd.DataFrame:
-    """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...).
+    """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...);
+    ``episodes_per_task``: an int or one count per task (:func:`episodes_per_cell`).
     ``parts_dir``: save the episodes in parts there as they finish and resume from them
     (:func:`run_episodes_in_parts`)."""
     eps = make_episodes(demos, episodes_per_task, seed, split_of)
@@ -418,10 +455,15 @@ def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]], episodes_per_task:
 def evaluate_stagewise(spec, demos: Mapping[str, Sequence[StoredDemo]],
                        episodes_per_stage: int, seed: int, *, workers: int = 1,
                        batch_envs: int = 16, max_stage: int | None = None,
-                       record: bool = False) -> pd.DataFrame:
+                       record: bool = False, per_stage: int | None = None) -> pd.DataFrame:
     """Appendix B.5: for every task and stage ``k+1`` (``k`` stackings pre-built), run one stage
-    from ``episodes_per_stage`` configurations; ``success`` = that stage completed."""
-    eps = make_episodes(demos, episodes_per_stage, seed, start_stages="all", one_stage=True)
+    from ``episodes_per_stage`` configurations; ``success`` = that stage completed.
+    ``per_stage``: instead, that many episodes per stage index spread over the tasks
+    (:func:`stagewise_episodes`)."""
+    if per_stage:
+        eps = stagewise_episodes(demos, per_stage, seed)
+    else:
+        eps = make_episodes(demos, episodes_per_stage, seed, start_stages="all", one_stage=True)
     if max_stage is not None:
         eps = [e for e in eps if e["stage"] <= max_stage]
     rows, stats = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=record)
@@ -459,10 +501,11 @@ class StagewiseCallback(Callback):
 
     def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], every: int,
                  episodes_per_stage: int, seed: int, *, copies: int = 10, workers: int = 1,
-                 batch_envs: int = 16, max_stage: int | None = None):
+                 batch_envs: int = 16, max_stage: int | None = None,
+                 per_stage: int | None = None):
         self.demos, self.every, self.episodes = demos, max(1, every), episodes_per_stage
         self.seed, self.copies, self.workers = seed, copies, workers
-        self.batch_envs, self.max_stage = batch_envs, max_stage
+        self.batch_envs, self.max_stage, self.per_stage = batch_envs, max_stage, per_stage
 
     def on_epoch_end(self, trainer, row: dict) -> None:
         if row["epoch"] % self.every:
@@ -472,7 +515,7 @@ class StagewiseCallback(Callback):
         df = evaluate_stagewise(spec, self.demos, self.episodes,
                                 seed_for(self.seed, "stagewise", row["epoch"]),
                                 workers=self.workers, batch_envs=self.batch_envs,
-                                max_stage=self.max_stage)
+                                max_stage=self.max_stage, per_stage=self.per_stage)
         trainer.model.train()
         for stage, g in df.groupby("stage"):
             row[f"stage{stage}_success"] = float(g["success"].mean())
@@ -495,7 +538,7 @@ def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
 
 __all__ = [
     "NetSpec", "PART_EPISODES", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
-    "evaluate_stagewise", "make_episodes", "outcome_breakdown", "run_episodes",
+    "episodes_per_cell", "evaluate_stagewise", "make_episodes", "stagewise_episodes", "outcome_breakdown", "run_episodes",
     "run_episodes_in_parts", "run_lockstep",
     "stagewise_curves", "success_table",
 ]

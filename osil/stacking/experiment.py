@@ -61,11 +61,12 @@ from osil.stacking.policy import (
 from osil.train import Trainer, load_checkpoint
 
 FAMILY = "stacking"
-_TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p", "batch_tasks",
-                 "pairs_per_demo", "bc_iterations", "dagger_episodes_per_task",
-                 "dagger_iterations", "iterations_per_epoch", "stagewise_every_epochs",
-                 "stagewise_episodes", "ensemble", "pos_scale", "robot_scale", "grip_loss",
-                 "grip_switch_weight", "attention_init_scale", "max_stages", "seed")
+_TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p",
+                 "max_frames_per_stage", "batch_tasks", "batch_grouping", "pairs_per_demo",
+                 "bc_iterations", "dagger_episodes_per_task", "dagger_iterations",
+                 "iterations_per_epoch", "stagewise_every_epochs", "stagewise_episodes",
+                 "stagewise_episodes_per_stage", "ensemble", "pos_scale", "robot_scale",
+                 "grip_loss", "grip_switch_weight", "attention_init_scale", "max_stages", "seed")
 
 
 # ------------------------------------------------------------------------------ data
@@ -133,7 +134,7 @@ def net_config(cfg: StackingConfig, method: str) -> StackingNetConfig:
     return StackingNetConfig(
         D=cfg.D, heads=cfg.heads, nbr_heads=cfg.heads, hidden=tuple(cfg.hidden),
         action_head=METHODS[method].get("action_head", cfg.action_head), bins=tuple(cfg.bins),
-        dropout_p=cfg.dropout_p,
+        dropout_p=cfg.dropout_p, max_frames_per_stage=cfg.max_frames_per_stage,
         conditioning=METHODS[method]["conditioning"], pos_scale=cfg.pos_scale,
         grip_loss=cfg.grip_loss, grip_switch_weight=cfg.grip_switch_weight,
         attention_init_scale=cfg.attention_init_scale, robot_scale=tuple(cfg.robot_scale),
@@ -206,10 +207,13 @@ def rollouts_path(cfg: StackingConfig, method: str, round_: int, policy) -> Path
     return run_dir(cfg) / f"{_round_stem(cfg, method, round_)}_by{digest}_rollouts.pkl"
 
 
-def evaluation_path(cfg: StackingConfig, method: str, spec, episodes: int) -> Path:
+def evaluation_path(cfg: StackingConfig, method: str, spec, episodes: int | dict) -> Path:
     """The cached evaluation of ``spec`` (a :class:`~osil.stacking.evaluation.NetSpec`: its
     weights' digest, ensemble size and seed; or a scripted spec) on ``episodes`` episodes per
-    task, in :func:`run_dir` (whose key holds the data and the code)."""
+    task (one count, or one per task), in :func:`run_dir` (whose key holds the data and the
+    code)."""
+    if isinstance(episodes, dict) and len(set(episodes.values())) == 1:
+        episodes = next(iter(episodes.values()))  # one count for all: the key of an int
     key = {"method": method, "episodes": episodes, "seed": cfg.seed}
     if isinstance(spec, EV.NetSpec):  # the weights and the preprocessing / head around them
         key.update(weights=state_digest(spec.state), copies=spec.copies, ensemble_seed=spec.seed,
@@ -259,7 +263,8 @@ def train_method(
                 batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r, parts_dir=parts))
             extra = DG.aggregate(extra, policy_view(new))  # the file keeps every observation
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
-        sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra)
+        sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra,
+                              grouping=cfg.batch_grouping)
         seed = seed_for(cfg.seed, cond, "round", r)
         if net is None:
             net = build_net(nc, data.train, seed, cfg.batch_tasks, cfg.pairs_per_demo)
@@ -270,7 +275,8 @@ def train_method(
             cbs.append(EV.StagewiseCallback(
                 data.train, cfg.stagewise_every_epochs, cfg.stagewise_episodes,
                 seed_for(cfg.seed, cond, "stagewise", r), copies=cfg.ensemble,
-                workers=cfg.eval_workers, batch_envs=cfg.batch_envs))
+                workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
+                per_stage=cfg.stagewise_episodes_per_stage or None))
         trainer = Trainer(net, make_batch_fn(sampler), loss_fn, seed=seed,
                           device=training_device(),
                           meta=model_meta(cfg, method, r), checkpoint_path=path,
@@ -325,14 +331,27 @@ def _cached(path: Path, fn):
     return result
 
 
+def eval_episodes(cfg: StackingConfig, data: StackingData, rounds: bool = False
+                  ) -> dict[str, int]:
+    """Episodes per task of a final evaluation (``rounds``: of an earlier DAgger round's):
+    ``eval_episodes_per_task`` each, raised so that every cell (split x stages) gets
+    ``eval_min_episodes_per_cell`` (:func:`osil.stacking.evaluation.episodes_per_cell`)."""
+    if rounds:
+        per_task = cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task
+        per_cell = cfg.round_eval_min_episodes_per_cell
+    else:
+        per_task, per_cell = cfg.eval_episodes_per_task, cfg.eval_min_episodes_per_cell
+    return EV.episodes_per_cell(sorted(data.heldout), per_task, per_cell, data.split_of)
+
+
 def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
-                    data: StackingData, progress: bool = True, episodes: int | None = None
-                    ) -> pd.DataFrame:
-    """Greedy policy (``ensemble`` copies), ``episodes`` (default ``eval_episodes_per_task``)
-    episodes per task of the held-out demonstrations (training and test layouts), one row per
-    episode."""
+                    data: StackingData, progress: bool = True,
+                    episodes: dict[str, int] | None = None) -> pd.DataFrame:
+    """Greedy policy (``ensemble`` copies), ``episodes`` per task (default
+    :func:`eval_episodes`) of the held-out demonstrations (training and test layouts), one row
+    per episode."""
     _check_data(cfg, data)
-    episodes = episodes or cfg.eval_episodes_per_task
+    episodes = episodes or eval_episodes(cfg, data)
     spec = EV.NetSpec.from_net(net, cfg.ensemble, seed_for(cfg.seed, method, "ensemble"))
     return _cached(evaluation_path(cfg, method, spec, episodes), lambda parts: EV.evaluate(
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
@@ -345,9 +364,10 @@ def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
     """The scripted demonstrator (with the data's injected noise) on the same episodes."""
     _check_data(cfg, data)
     spec = EV.ScriptedSpec(data.data_config.noise_std)
-    return _cached(evaluation_path(cfg, "demo", spec, cfg.eval_episodes_per_task),
+    episodes = eval_episodes(cfg, data)
+    return _cached(evaluation_path(cfg, "demo", spec, episodes),
                    lambda parts: EV.evaluate(
-        spec, data.heldout, cfg.eval_episodes_per_task, seed_for(cfg.seed, "evaluation"),
+        spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
         progress=progress, parts_dir=parts).assign(method="demo"))
 
@@ -374,7 +394,7 @@ def evaluate_earlier_rounds(cfg: StackingConfig, method: str, data: StackingData
     """Evaluations (as :func:`evaluate_method`, ``round_eval_episodes_per_task`` episodes per
     task) of ``method``'s policy after each DAgger round before its last
     (1 .. dagger_rounds - 1), column ``round``; empty for BC methods."""
-    n = cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task
+    n = eval_episodes(cfg, data, rounds=True)
     out = [evaluate_method(cfg, method, load_policy(cfg, method, round_=r), data,
                            progress, episodes=n).assign(round=r)
            for r in range(1, rounds_of(cfg, method))]
@@ -520,7 +540,8 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
 # The reports (workload, tables, figures) live in osil.stacking.report, outside the code version of
 # the policies' cache key; they stay reachable here.
 _REPORT = ("workload", "success_by_stages", "rates_long", "beside_paper", "head_comparison",
-           "breakdown_beside_paper", "plot_success_by_stages", "plot_stagewise_curves")
+           "breakdown_beside_paper", "plot_success_by_stages", "plot_stagewise_curves",
+           "success_by_iterations", "plot_success_by_iterations", "compare_methods")
 
 
 def __getattr__(name):
@@ -534,7 +555,7 @@ def __getattr__(name):
 __all__ = [
     "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "by_round",
     "checkpoint_path", "evaluate_demo", "evaluate_earlier_rounds", "evaluate_method",
-    "data_identity", "evaluation_path", "load_data", "load_policy", "model_meta", "net_config",
+    "data_identity", "eval_episodes", "evaluation_path", "load_data", "load_policy", "model_meta", "net_config",
     "rollouts_path", "run", "run_dir", "run_key", "task_layouts", "train_method",
     "training_groups", "training_device", *_REPORT,
 ]

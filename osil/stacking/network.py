@@ -84,6 +84,11 @@ class StackingNetConfig:
     (PyTorch's split: kernel 2 sees t - dilation//2 and t + dilation - dilation//2)"""
     dropout_p: float = 0.95
     """temporal dropout: share of demonstration steps thrown away (ceil(T(1-p)) kept)"""
+    max_frames_per_stage: int = 0
+    """temporal dropout per stage when > 0: each stage keeps ``min(ceil(L_s(1-p)), this)``
+    (>= 1) of its ``L_s`` steps, drawn within the stage (needs ``stage_ends``), so a
+    demonstration keeps at most this many frames a stage however slowly it was recorded;
+    0 = the paper's rule over the whole demonstration"""
     conditioning: Literal["full", "final_state", "snapshot"] = "full"
     """what the policy sees of a demonstration: all of it (temporal dropout), its last frame, or
     the last frame of each stage (``stage_ends``)"""
@@ -134,6 +139,10 @@ class StackingNetConfig:
             raise ValueError(f"unknown conv_padding {self.conv_padding!r}")
         if not 0.0 <= self.dropout_p < 1.0:
             raise ValueError(f"dropout_p must be in [0, 1), got {self.dropout_p}")
+        if int(self.max_frames_per_stage) != self.max_frames_per_stage or \
+                self.max_frames_per_stage < 0:
+            raise ValueError("max_frames_per_stage must be an int >= 0 (0: off), got "
+                             f"{self.max_frames_per_stage!r}")
         for name in ("bins", "action_low", "action_high"):
             if len(getattr(self, name)) != self.action_dim:
                 raise ValueError(f"{name} needs {self.action_dim} entries")
@@ -266,12 +275,73 @@ def temporal_dropout_frames(
     return frames, frame_mask
 
 
+def stage_dropout_frames(
+    mask: Tensor, stage_ends: Tensor, p: float, max_per_stage: int,
+    generator: torch.Generator | None = None, copies: int = 1,
+) -> tuple[Tensor, Tensor]:
+    """Temporal dropout within stages: per row and stage, ``min(ceil(L_s(1-p)), max_per_stage)``
+    (>= 1) of the stage's ``L_s`` real steps, drawn uniformly without replacement; all rows'
+    frames returned in time order.
+
+    Stage ``s`` of a row is the steps after stage end ``s-1`` up to and including stage end ``s``
+    (the first starts at step 0); steps after the last stage end belong to the last stage.
+
+    Args:
+        mask: ``(B, T)`` bool real steps. ``stage_ends``: ``(B, S)`` long frame indices, padded
+            with -1 after the real entries (at least one per row). ``copies``: independent
+            draws, copy-major rows. ``generator``: source of randomness (its device is used).
+    Returns:
+        ``frames (copies*B, F)`` long and ``frame_mask (copies*B, F)`` bool, ``F`` = max kept.
+    """
+    B, T = mask.shape
+    dev = mask.device
+    ends = stage_ends.to(dev).long()  # (B, S)
+    real_end = ends >= 0  # (B, S)
+    if not bool(real_end[:, 0].all()):
+        raise ValueError("every demonstration needs at least one stage end")
+    num_stages = real_end.sum(1)  # (B,)
+    pos = torch.arange(T, device=dev)  # (T,)
+    # stage of each step: how many real stage ends lie strictly before it, capped at the last
+    before = (ends[:, None, :] < pos[None, :, None]) & real_end[:, None, :]  # (B, T, S)
+    stage = torch.minimum(before.sum(2), (num_stages - 1)[:, None])  # (B, T)
+    S = ends.shape[1]
+    onehot = F.one_hot(stage, S) & mask[:, :, None]  # (B, T, S) real steps per stage
+    lengths = onehot.sum(1)  # (B, S) real steps per stage
+    keep = torch.ceil(lengths.double() * (1.0 - p) - 1e-9).long().clamp(min=1)  # (B, S)
+    keep = torch.minimum(torch.minimum(keep, lengths), torch.tensor(max_per_stage, device=dev))
+    start = torch.cumsum(lengths, 1) - lengths  # (B, S) rank of each stage's first step
+    gen_dev = generator.device if generator is not None else dev
+    scores = torch.rand(copies * B, T, generator=generator, device=gen_dev).to(dev)  # (K*B, T)
+    real = mask.repeat(copies, 1)  # (K*B, T)
+    stage_k = stage.repeat(copies, 1)  # (K*B, T)
+    # sort by (stage, random score), padded steps last: a step's rank minus its stage's start is
+    # its rank within the stage
+    key = torch.where(real, stage_k.double() + scores.double(), torch.full_like(scores, 1e9,
+                      dtype=torch.float64))  # (K*B, T)
+    rank = key.argsort(1).argsort(1)  # (K*B, T)
+    within = rank - start.repeat(copies, 1).gather(1, stage_k)  # (K*B, T)
+    chosen = real & (within < keep.repeat(copies, 1).gather(1, stage_k))  # (K*B, T)
+    counts = chosen.sum(1)  # (K*B,)
+    Fk = int(counts.max())
+    frames = torch.where(chosen, pos, pos + T).argsort(1)[:, :Fk]  # (K*B, F) chosen, in order
+    frame_mask = torch.arange(Fk, device=dev)[None, :] < counts[:, None]  # (K*B, F)
+    return frames, frame_mask
+
+
 def downsample(
-    demo: Demo, p: float, generator: torch.Generator | None = None, copies: int = 1
+    demo: Demo, p: float, generator: torch.Generator | None = None, copies: int = 1,
+    stage_ends: Tensor | None = None, max_per_stage: int = 0,
 ) -> Demo:
     """Temporal dropout (section 4.1): ``copies`` independently downsampled copies of ``demo``
-    (copy-major rows ``k*B + b``), each keeping ``ceil(L(1-p))`` steps in order."""
-    frames, frame_mask = temporal_dropout_frames(demo.mask, p, generator, copies)
+    (copy-major rows ``k*B + b``), each keeping ``ceil(L(1-p))`` steps in order; with
+    ``max_per_stage > 0``, at most that many per stage (:func:`stage_dropout_frames`)."""
+    if max_per_stage:
+        if stage_ends is None:
+            raise ValueError("temporal dropout with max_frames_per_stage needs stage_ends")
+        frames, frame_mask = stage_dropout_frames(demo.mask, stage_ends, p, max_per_stage,
+                                                  generator, copies)
+    else:
+        frames, frame_mask = temporal_dropout_frames(demo.mask, p, generator, copies)
     return select_frames(demo.repeat(copies), frames, frame_mask)
 
 
@@ -635,7 +705,11 @@ class StackingPolicyNet(nn.Module):
         """Frames the configured conditioning shows the network (``copies`` only for "full")."""
         cond = self.config.conditioning
         if cond == "full":
-            return downsample(demo, self.config.dropout_p, generator, copies)
+            ends = None
+            if self.config.max_frames_per_stage and stage_ends is not None:
+                ends = stage_end_frames(stage_ends, demo.mask.device)[0]  # (B, S)
+            return downsample(demo, self.config.dropout_p, generator, copies, ends,
+                              self.config.max_frames_per_stage)
         if cond == "final_state":
             return final_state(demo)
         if stage_ends is None:
@@ -823,4 +897,5 @@ __all__ = [
     "snapshot",
     "stage_end_frames",
     "temporal_dropout_frames",
+    "stage_dropout_frames",
 ]

@@ -111,11 +111,19 @@ def collate_obs(
 
 # ------------------------------------------------------------------------------ sampling
 
+# How a batch's tasks are drawn: "none" = uniformly with replacement (the paper's sampler);
+# "stages" = all from tasks of one number of stages (osil.data.sampler.PairedSampler's groups):
+# a batch pads its demonstrations to the longest, and the length of a demonstration grows with
+# its stages (~50-65 control steps each), so batches of one stage count pad little.
+GROUPINGS = ("none", "stages")
+
+
 class PairSampler(PairedSampler):
     """Section 3.3's paired sampler with the stacking defaults: pairs may also come from extra
     (DAgger) trajectories, block counts are zero-padded, and only what the network reads is
     gathered. The conditioning demonstration is always an expert one; the draws are those of
     :class:`osil.data.sampler.PairedSampler`. Call ``sample(rng)`` with the trainer's generator.
+    ``grouping="stages"``: each batch's tasks share their number of stages (:data:`GROUPINGS`).
     """
 
     def __init__(
@@ -125,9 +133,17 @@ class PairSampler(PairedSampler):
         pairs_per_demo: int,
         extra: Mapping[str, Sequence[StoredDemo]] | None = None,
         step_extras: Sequence[str] = (TARGET_KEY, "actions_discrete"),
+        grouping: str = "none",
     ):
+        if grouping not in GROUPINGS:
+            raise ValueError(f"unknown batch grouping {grouping!r}: choose one of {GROUPINGS}")
+        groups = None
+        if grouping == "stages":
+            from osil.stacking.layouts import Layout
+
+            groups = {t: Layout.parse(t.replace("_", " ")).num_stages for t in demos}
         super().__init__(demos, batch_tasks, pairs_per_demo, step_extras=step_extras,
-                         extra=extra, pad=True, obs_keys=DEMO_OBS_KEYS)
+                         extra=extra, pad=True, obs_keys=DEMO_OBS_KEYS, groups=groups)
 
 
 @dataclass

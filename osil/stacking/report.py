@@ -56,26 +56,39 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     """
     from osil.stacking.task import STEPS_PER_STAGE
 
+    from osil.stacking.dataset import task_name
+
     methods = resolve_methods(cfg, methods or cfg.methods)
     lays = task_layouts(cfg)
     train = lays["train"]
     heldout = train + lays["test"]
     train_stages = sum(len(lay.stages) for lay in train)  # (task, stage start) pairs
-    heldout_stages = sum(len(lay.stages) for lay in heldout)
+    split_of = {task_name(lay): "train" for lay in train}
+    split_of.update({task_name(lay): "test" for lay in lays["test"]})
+    stages_of = {task_name(lay): lay.num_stages for lay in heldout}
 
     def full(n_per_task: int, tasks_stages: int, n_tasks: int) -> tuple:
         return n_per_task * n_tasks, "episodes", n_per_task * tasks_stages * STEPS_PER_STAGE
 
-    rows = [("evaluation", "demo",
-             *full(cfg.eval_episodes_per_task, heldout_stages, len(heldout)))]
+    def evaluation(per_task: int, per_cell: int) -> tuple:
+        counts = EV.episodes_per_cell(sorted(split_of), per_task, per_cell, split_of)
+        return (sum(counts.values()), "episodes",
+                sum(n * stages_of[t] for t, n in counts.items()) * STEPS_PER_STAGE)
+
+    final = evaluation(cfg.eval_episodes_per_task, cfg.eval_min_episodes_per_cell)
+    rows = [("evaluation", "demo", *final)]
+    if cfg.stagewise_episodes_per_stage:  # per stage index, whatever the number of tasks
+        max_stage = max(lay.num_stages for lay in train)
+        per_point = cfg.stagewise_episodes_per_stage * max_stage
+    else:
+        per_point = train_stages * cfg.stagewise_episodes
     runs: dict[str, int] = {}
     for m in methods:  # a run's rounds: the most of the methods that share it
         runs[_stem(cfg, m)] = max(runs.get(_stem(cfg, m), 0), rounds_of(cfg, m))
     for stem, rounds in runs.items():
         its = [cfg.bc_iterations] + [cfg.dagger_iterations] * rounds  # per round
         total = sum(its)
-        one_stage = sum(_stagewise_points(cfg, n) for n in its) * train_stages \
-            * cfg.stagewise_episodes
+        one_stage = sum(_stagewise_points(cfg, n) for n in its) * per_point
         rows += [("training", stem, total, "iterations", None),
                  ("training", stem, total * cfg.batch_tasks * cfg.pairs_per_demo, "samples",
                   None),
@@ -83,13 +96,14 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
                   *full(rounds * cfg.dagger_episodes_per_task, train_stages, len(train))),
                  ("stage-wise", stem, one_stage, "one-stage episodes",
                   one_stage * STEPS_PER_STAGE)]
-    n_round = cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task
+    count, unit, steps = evaluation(
+        cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task,
+        cfg.round_eval_min_episodes_per_cell)
     for m in methods:
-        rows.append(("evaluation", m,
-                     *full(cfg.eval_episodes_per_task, heldout_stages, len(heldout))))
+        rows.append(("evaluation", m, *final))
         if cfg.eval_dagger_rounds and rounds_of(cfg, m) > 1:
-            rows.append(("earlier rounds", m,
-                         *full((rounds_of(cfg, m) - 1) * n_round, heldout_stages, len(heldout))))
+            k = rounds_of(cfg, m) - 1
+            rows.append(("earlier rounds", m, k * count, unit, k * steps))
     out = pd.DataFrame(rows, columns=["phase", "item", "count", "unit", "max_steps"])
     out["max_steps"] = out["max_steps"].astype("Int64")
     return out
@@ -151,6 +165,45 @@ def head_comparison(cfg: StackingConfig, evals: pd.DataFrame) -> pd.DataFrame:
         return pd.DataFrame()
     return EV.success_table(pd.concat(parts, ignore_index=True),
                             by=("split", "stages", "algorithm", "head"))
+
+
+# The paper's comparisons (section 5) that notebook 03 checks: (name, method a, method b, stage
+# counts pooled (None: all), what the paper found).
+COMPARISONS = (
+    ("full demonstration vs final state, 5+ stages", "dagger", "final_state", range(5, 9),
+     "the full demonstration better"),
+    ("full demonstration vs snapshot", "dagger", "snapshot", None, "about as good or better"),
+    ("BC vs DAGGER", "bc", "dagger", None, "about as good"),
+)
+
+
+def compare_methods(evals: pd.DataFrame, comparisons=COMPARISONS) -> pd.DataFrame:
+    """Each comparison per split: the two methods' success pooled over the stage counts named
+    (episodes, rate), the difference a - b (points) with its 95% interval
+    (:func:`osil.stats.difference_interval`, as for independent samples: both methods run the
+    same episodes, which a paired test would exploit, so the interval is on the wide side), and
+    what the interval says: ``a better``, ``b better`` or ``cannot tell``."""
+    from osil.stats import Rate, difference_interval
+
+    rows = []
+    for name, a, b, stages, paper in comparisons:
+        for split in ("train", "test"):
+            sel = evals[evals["split"] == split]
+            if stages is not None:
+                sel = sel[sel["stages"].isin(list(stages))]
+            ra, rb = (Rate(int(sel.loc[sel["method"] == m, "success"].sum()),
+                           int((sel["method"] == m).sum())) for m in (a, b))
+            if not ra.n or not rb.n:
+                continue
+            lo, hi = difference_interval(ra, rb)
+            verdict = "a better" if lo > 0 else "b better" if hi < 0 else "cannot tell"
+            used = sorted(sel["stages"].unique())
+            rows.append({"comparison": name, "split": split,
+                         "stages": f"{min(used)}-{max(used)}" if len(used) > 1 else str(used[0]),
+                         "a": PRETTY[a], "b": PRETTY[b], "a_%": 100 * ra.rate, "a_n": ra.n,
+                         "b_%": 100 * rb.rate, "b_n": rb.n, "a-b_points": 100 * (ra.rate - rb.rate),
+                         "lo": 100 * lo, "hi": 100 * hi, "ours": verdict, "paper": paper})
+    return pd.DataFrame(rows).set_index(["comparison", "split"]) if rows else pd.DataFrame()
 
 
 def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
@@ -224,7 +277,66 @@ def plot_stagewise_curves(trained: dict, axes=None):
     return axes
 
 
+def success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame) -> pd.DataFrame:
+    """Full-episode success of every DAgger method after each round (:func:`experiment.by_round`
+    rows) against the training iterations it had then (``bc_iterations + round *
+    dagger_iterations``): one row per (method, split, stages, round) with the interval and
+    episode count."""
+    if rounds is None or not len(rounds):
+        return pd.DataFrame()
+    t = EV.success_table(rounds, by=("method", "split", "stages", "round")).reset_index()
+    t["iterations"] = cfg.bc_iterations + t["round"] * cfg.dagger_iterations
+    return t
+
+
+def plot_success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame, axes=None):
+    """Success against training iterations per number of stages (:func:`success_by_iterations`):
+    one row of panels per DAgger method, training and test tasks side by side, one line per
+    stage count with 95% intervals; the paper's final number of that method as a tick at the
+    right edge."""
+    import matplotlib.pyplot as plt
+
+    from osil.plotting import interval_errorbars
+
+    t = success_by_iterations(cfg, rounds)
+    methods = [m for m in PRETTY if m in set(t["method"])]
+    all_stages = sorted(t["stages"].unique())  # one colour per stage count on every panel
+    colour_of = {s: plt.cm.viridis(i / max(1, len(all_stages) - 1))
+                 for i, s in enumerate(all_stages)}
+    if axes is None:
+        _, axes = plt.subplots(len(methods), 2, figsize=(10, 2.9 * len(methods)),
+                               squeeze=False, sharex=True, sharey=True)
+    for row, m in zip(axes, methods):
+        for ax, split in zip(row, ("train", "test")):
+            sub = t[(t["method"] == m) & (t["split"] == split)]
+            ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
+            for s in sorted(sub["stages"].unique()):
+                g = sub[sub["stages"] == s].sort_values("iterations")
+                colour = colour_of[s]
+                ax.errorbar(g["iterations"] / 1000, 100 * g["success"],
+                            yerr=interval_errorbars(g["success"], g["ci_low"], g["ci_high"]),
+                            marker="o", ms=3, capsize=2, color=colour, label=f"{s} stages")
+                if m in ref.columns and s in ref.index:
+                    ax.scatter([g["iterations"].max() / 1000], [ref.loc[s, m]], marker="_",
+                               s=120, color=colour, zorder=3)
+            ax.set_title(f"{PRETTY[m]}, {'training' if split == 'train' else 'test'} tasks")
+            ax.set_ylim(-3, 103)
+            ax.grid(alpha=0.3)
+        row[0].set_ylabel("success (%)")
+        handles = {}
+        for ax in row:
+            for h, label in zip(*ax.get_legend_handles_labels()):
+                handles.setdefault(label, h)
+        order = sorted(handles, key=lambda label: int(label.split()[0]))
+        row[1].legend([handles[k] for k in order], order, fontsize=7, loc="upper left",
+                      bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
+    for ax in axes[-1]:
+        ax.set_xlabel("training iterations (thousands)")
+    return axes
+
+
 __all__ = [
-    "beside_paper", "breakdown_beside_paper", "head_comparison", "plot_stagewise_curves",
-    "plot_success_by_stages", "rates_long", "success_by_stages", "workload",
+    "COMPARISONS", "beside_paper", "breakdown_beside_paper", "compare_methods", "head_comparison", "plot_stagewise_curves",
+    "plot_success_by_iterations", "plot_success_by_stages", "rates_long",
+    "success_by_iterations", "success_by_stages", "workload",
 ]
