@@ -243,12 +243,12 @@ class StackingDataConfig:
     (8 covers them all)."""
     layouts_per_stage: int = 0
     """If > 0, at most this many layouts per stage count and split (0: all of them)."""
-    demos_per_task: int = 30
+    demos_per_task: int = 24
     """Successful training demonstrations per training layout (the paper: 1000; >= 2: training
-    pairs one with another). ``small`` keeps all 140 training layouts with 30 each rather than
-    fewer layouts with more: generalising to the test layouts needs many layouts, and 30 x 140
-    demonstrations are collected in ~20 min on 2 cores."""
-    test_demos_per_task: int = 12
+    pairs one with another). ``small`` keeps all 140 training layouts with 24 each rather than
+    fewer layouts with more: generalising to the test layouts needs many layouts, and notebook
+    01 collects 24 + 10 per layout within its ~45 min on 2 cores."""
+    test_demos_per_task: int = 10
     """Successful demonstrations per layout held out for evaluation (conditioning on unseen
     demonstrations), for training and test layouts alike (an evaluation with more episodes per
     layout cycles through them, each episode from its own initial state)."""
@@ -627,13 +627,15 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     #   keeps ~3 frames a stage, and BC learned far worse with it (README).
     # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
     # - evaluation: >= 100 episodes per (split, stage count) cell, each task its share
-    #   (3 test layouts of 8 stages get 34 each); the round before the last on >= 30.
+    #   (3 test layouts of 8 stages get 34 each): ~3.3 of the <= 6 CPU-h the workload
+    #   benchmark prices, so the DAgger round before the last is not evaluated
+    #   (eval_dagger_rounds; success against iterations keeps BC and the final round).
     # - stage-wise points: 20 one-stage episodes per stage index (not per task and stage:
     #   1 150 episodes a point with 140 tasks).
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
-        eval_episodes_per_task=1, eval_min_episodes_per_cell=100,
+        eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
         train_workers=2, dropout_p=0.8, max_frames_per_stage=8, batch_grouping="stages",
         ema_decay=0.999,

@@ -158,12 +158,27 @@ def source_fingerprint(source: str) -> str:
     return hashlib.sha256(ast.dump(tree, include_attributes=False).encode()).hexdigest()
 
 
+class SourceChangedError(RuntimeError):
+    """A module's source file changed after this process imported osil."""
+
+
 def _source_of(name: str) -> str:
-    module_name, _, attr = name.partition(":")
-    module = importlib.import_module(module_name)
-    obj = getattr(module, attr) if attr else module
+    import os
     import textwrap
 
+    import osil
+
+    module_name, _, attr = name.partition(":")
+    module = importlib.import_module(module_name)
+    # The fingerprint reads the file, while the process runs what it imported: after an edit
+    # the two differ (and a function's source is read at its old line numbers), so a cache key
+    # would describe code that is not running. Refuse rather than key a result wrongly.
+    if os.path.getmtime(module.__file__) > osil.IMPORTED_AT:
+        raise SourceChangedError(
+            f"{module.__file__} changed after this process imported osil: restart the process "
+            "(in a notebook, restart the kernel) so that the cache keys describe the code "
+            "that runs")
+    obj = getattr(module, attr) if attr else module
     return textwrap.dedent(inspect.getsource(obj))
 
 

@@ -5,6 +5,7 @@ and the particle budget curve's reading of a learning curve."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 from collections import Counter
 
 import numpy as np
@@ -286,3 +287,63 @@ def test_the_paper_comparisons_pool_the_stage_counts_they_name():
     snap = t.loc[("full demonstration vs snapshot", "train")]
     assert snap["a_n"] == 30 and snap["ours"] == "cannot tell"  # 17/30 against 15/30
     assert ("BC vs DAGGER", "test") not in t.index  # no test episodes: no row
+
+
+# ------------------------------------------------------------------------------ collection
+
+def test_collection_labels_each_state_once_with_the_labels_of_deciding_it_afresh():
+    from osil.stacking.dataset import _clean_actions, _collect_shard, _Labelling
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    shard = {"layout": "ab cd", "seed": 3, "noise_std": 0.1, "count": 2, "max_attempts": 8,
+             "bins": (21, 21, 21, 2)}
+    demos = _collect_shard(shard)["ab_cd"]
+    env = load("ab cd", seed=0)
+    policy = ScriptedPolicy.for_env(env)  # noise-free: act() is what labels a state
+    for d in demos:
+        obs = {k: np.asarray(v) for k, v in d.obs.items()}
+        np.testing.assert_array_equal(d.extras["actions_clean"], _clean_actions(policy, obs))
+    # and wrapping the policy changes no action, observation or draw of the noise
+    runs = []
+    for wrap in (False, True):
+        rng = np.random.default_rng(11)
+        env = load("ab cd", seed=rng)
+        noisy = ScriptedPolicy.for_env(env, noise_std=0.1, rng=rng)
+        runs.append(run_episode(env, _Labelling(noisy) if wrap else noisy, rng))
+    np.testing.assert_array_equal(runs[0]["actions"], runs[1]["actions"])
+    np.testing.assert_array_equal(runs[0]["observations"]["block_pos"],
+                                  runs[1]["observations"]["block_pos"])
+
+
+def test_a_source_edited_after_import_is_refused_not_keyed(tmp_path):
+    import subprocess
+    import sys
+    import textwrap
+
+    # a copy of the package, imported, then one of its keyed modules edited
+    import osil
+
+    src = Path(osil.__file__).parent
+    pkg = tmp_path / "osil"
+    import shutil
+
+    shutil.copytree(src, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    script = textwrap.dedent(f"""
+        import sys, time, os
+        sys.path.insert(0, {str(tmp_path)!r})
+        import osil.provenance as P
+        assert P.__file__.startswith({str(tmp_path)!r})
+        time.sleep(0.05)
+        path = os.path.join({str(pkg)!r}, "stacking", "layouts.py")
+        os.utime(path)  # touched after import, as an editor's save
+        try:
+            P.code_version("stacking_data")
+        except P.SourceChangedError as e:
+            print("refused:", "restart" in str(e))
+        else:
+            print("keyed")
+    """)
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         cwd=tmp_path)
+    assert out.stdout.strip() == "refused: True", out.stderr

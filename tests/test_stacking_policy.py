@@ -411,7 +411,8 @@ def test_max_stages_keeps_only_the_short_tasks(monkeypatch):
 
 @pytest.mark.slow
 def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch):
-    """Same seed, same numbers, whether the methods train in this process or in two."""
+    """Same seed, same numbers, whether the methods train in this process or in two (where the
+    parent evaluates the BC pre-training and the earlier DAgger rounds while they train)."""
     import dataclasses
     import shutil
 
@@ -419,7 +420,11 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
 
     from osil.config import load_config
 
-    cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1)
+    cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, dagger_rounds=2,
+                              eval_dagger_rounds=True, round_eval_episodes_per_task=1)
+    groups = X.training_groups(cfg, list(cfg.methods), 2)
+    assert sorted(X._parent_jobs(cfg, groups)) == [
+        ("bc", 0), ("dagger", 1), ("final_state", 1), ("snapshot", 1)]
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
     results = {}
     for n in (1, 2):
@@ -430,6 +435,10 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
     ev = {n: r.evaluations[cols].sort_values(cols[:3]).reset_index(drop=True)
           for n, r in results.items()}
     pd.testing.assert_frame_equal(ev[1], ev[2])
+    rounds = {n: r.rounds[[*cols, "round"]].sort_values(["round", *cols[:3]])
+              .reset_index(drop=True) for n, r in results.items()}
+    assert set(rounds[1]["round"]) == {0, 1, 2}
+    pd.testing.assert_frame_equal(rounds[1], rounds[2])
     for m in cfg.methods:
         np.testing.assert_allclose(results[1].trained[m].history["loss"],
                                    results[2].trained[m].history["loss"], rtol=1e-6)
@@ -589,11 +598,15 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     assert X.bc_partner("snapshot") == "snapshot_bc"
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
                               dagger_rounds=2, stagewise_every_epochs=1, bc_iterations=25,
-                              round_eval_episodes_per_task=1,
+                              round_eval_episodes_per_task=1, eval_dagger_rounds=True,
                               methods=("final_state_bc", "final_state"))  # 25: a short epoch
     res = X.run(cfg, progress=False)
     r = res.rounds
     assert sorted(r["round"].unique()) == [0, 1, 2] and set(r["method"]) == {"final_state"}
+    # without the earlier rounds' evaluations: round 0 (the BC partner) and the last round only
+    off = X.by_round(dataclasses.replace(cfg, eval_dagger_rounds=False), res.evaluations,
+                     X.load_data(cfg, progress=False), progress=False)
+    assert sorted(off["round"].unique()) == [0, 2]
     cols = ["task", "episode", "outcome", "success", "steps", "stages_completed"]
     ev = res.evaluations
     pd.testing.assert_frame_equal(

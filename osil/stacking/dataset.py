@@ -111,8 +111,23 @@ def episode_to_demo(ep: dict, bins: Sequence[int], attrs: dict, clean=None) -> D
 
 
 def _clean_actions(policy, observations) -> np.ndarray:
+    """The noise-free label of every state of an episode, decided afresh."""
     T = observations["block_rel"].shape[0] - 1
     return np.stack([policy.act({k: v[t] for k, v in observations.items()}) for t in range(T)])
+
+
+class _Labelling:
+    """A scripted policy that keeps the noise-free label of every action it takes (the same
+    decision, so the labels equal :func:`_clean_actions` of the episode without deciding each
+    state twice)."""
+
+    def __init__(self, policy):
+        self.policy, self.labels = policy, []
+
+    def __call__(self, obs, rng=None):
+        action, label = self.policy.act_and_label(obs, rng=rng)
+        self.labels.append(label)
+        return action
 
 
 def _collect_shard(shard: dict) -> dict[str, list[Demo]]:
@@ -133,13 +148,14 @@ def _collect_shard(shard: dict) -> dict[str, list[Demo]]:
                 "max_attempts_per_demo"
             )
         attempts += 1
-        ep = run_episode(env, policy, rng)
+        labelled = _Labelling(policy)
+        ep = run_episode(env, labelled, rng)
         if ep["success"]:
             demos.append(episode_to_demo(
                 ep, shard["bins"],
                 {"seed": shard["seed"], "attempts": attempts - last,
                  "noise_std": shard["noise_std"]},
-                clean=_clean_actions(policy, ep["observations"]),
+                clean=np.stack(labelled.labels),
             ))
             last = attempts
     return {task_name(shard["layout"]): demos}

@@ -153,8 +153,14 @@ class ScriptedPolicy:
 
     # ------------------------------------------------------------------ public API
     def __call__(self, timestep_or_obs, physics=None, *, rng=None) -> np.ndarray:
+        return self.act_and_label(timestep_or_obs, rng=rng)[0]
+
+    def act_and_label(self, timestep_or_obs, *, rng=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(action, label)``: the action ``__call__`` returns (with the collection noise) and
+        the noise-free action :meth:`act` gives for the same observation, from one decision."""
         obs = getattr(timestep_or_obs, "observation", timestep_or_obs)
         action, phase = self._decide(obs)
+        clean = np.clip(action, -1.0, 1.0).astype(np.float32)
         if self.noise_std > 0:
             rng = rng if rng is not None else self.rng
             if rng is None:
@@ -163,7 +169,7 @@ class ScriptedPolicy:
             if phase in CONTACT_PHASES:
                 std *= self.params.contact_noise_scale
             action = action + rng.normal(0.0, std, size=4)
-        return np.clip(action, -1.0, 1.0).astype(np.float32)
+        return np.clip(action, -1.0, 1.0).astype(np.float32), clean
 
     def act(self, obs) -> np.ndarray:
         """Noise-free action (the label for DAgger)."""

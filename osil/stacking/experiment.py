@@ -405,7 +405,8 @@ def by_round(cfg: StackingConfig, evals: pd.DataFrame, data: StackingData,
              progress: bool = True) -> pd.DataFrame:
     """Every DAgger method of ``evals`` after every round: round 0 is its BC partner's
     evaluation (the same checkpoint; needs that method in ``evals``), the last round its own,
-    the rounds between evaluated (cached) by :func:`evaluate_earlier_rounds`. One row per
+    the rounds between evaluated (cached) by :func:`evaluate_earlier_rounds` when
+    ``eval_dagger_rounds`` is on (else left out). One row per
     episode, columns ``method`` (the DAgger method) and ``round``."""
     parts = []
     for m in evals["method"].unique():
@@ -414,7 +415,8 @@ def by_round(cfg: StackingConfig, evals: pd.DataFrame, data: StackingData,
         bc = bc_partner(m)
         if bc in set(evals["method"]):
             parts.append(evals[evals["method"] == bc].assign(method=m, round=0))
-        parts.append(evaluate_earlier_rounds(cfg, m, data, progress))
+        if cfg.eval_dagger_rounds:
+            parts.append(evaluate_earlier_rounds(cfg, m, data, progress))
         parts.append(evals[evals["method"] == m].assign(round=rounds_of(cfg, m)))
     return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame()
 
@@ -473,9 +475,12 @@ def training_groups(cfg: StackingConfig, methods: Sequence[str], n: int) -> list
     return [g for g in groups if g]
 
 
-def _train_group(cfg: StackingConfig, methods: Sequence[str], log_path: str) -> None:
-    """Process body of ``run(train_workers > 1)``: train and evaluate ``methods`` (results land
-    in the cache, where the parent process finds them)."""
+def _train_group(cfg: StackingConfig, methods: Sequence[str], log_path: str,
+                 not_evaluated: Sequence[str] = ()) -> None:
+    """Process body of ``run(train_workers > 1)``: train ``methods`` and evaluate their final
+    policies except ``not_evaluated`` (the parent evaluates those, and every earlier DAgger
+    round, meanwhile: :func:`_parent_jobs`). Results land in the cache, where the parent finds
+    them."""
     import sys
 
     with open(log_path, "a", buffering=1) as log:
@@ -483,10 +488,64 @@ def _train_group(cfg: StackingConfig, methods: Sequence[str], log_path: str) -> 
         data = load_data(cfg, progress=False)
         for m in methods:
             tr = train_method(cfg, m, data, progress=True)
-            evaluate_method(cfg, m, tr.net, data, progress=True)
-            if cfg.eval_dagger_rounds:
-                evaluate_earlier_rounds(cfg, m, data, progress=True)
+            if m not in not_evaluated:
+                evaluate_method(cfg, m, tr.net, data, progress=True)
             print(f"{m}: done ({tr.train_seconds / 60:.1f} min of training)", flush=True)
+
+
+def _parent_jobs(cfg: StackingConfig, groups: Sequence[Sequence[str]]) -> list[tuple[str, int]]:
+    """The evaluations ``run`` leaves to its own process while the training processes go on,
+    as ``(method, round)``: the BC policy of a training run that its process continues with
+    DAgger rounds (round 0), and with ``eval_dagger_rounds`` every DAgger method's rounds before
+    its last. Each can start once its checkpoint is complete (:func:`_checkpoint_complete`), so
+    a training process runs only its training and its final evaluations."""
+    jobs = []
+    for g in groups:
+        for m in g:
+            if not METHODS[m]["dagger"] and any(
+                    METHODS[o]["dagger"] and _stem(cfg, o) == _stem(cfg, m) for o in g):
+                jobs.append((m, 0))
+            if cfg.eval_dagger_rounds:
+                jobs += [(m, r) for r in range(1, rounds_of(cfg, m))]
+    return jobs
+
+
+def _checkpoint_complete(cfg: StackingConfig, method: str, round_: int) -> bool:
+    """Whether round ``round_`` of ``method`` has its checkpoint with all its iterations (a
+    checkpoint is written atomically, so a complete one holds the round's final weights)."""
+    path = checkpoint_path(cfg, method, round_)
+    if not path.exists():
+        return False
+    want = cfg.bc_iterations if round_ == 0 else cfg.dagger_iterations
+    return int(load_checkpoint(path).get("iteration", 0)) >= want
+
+
+def _run_parent_jobs(cfg: StackingConfig, data: StackingData, jobs, procs, progress: bool,
+                     poll_s: float = 5.0) -> None:
+    """Run ``jobs`` (:func:`_parent_jobs`) as their checkpoints complete, until every one ran
+    and every training process ended; a failed process raises with its log."""
+    import time
+
+    pending = list(jobs)
+    while True:
+        for p, g, log in procs:
+            if not p.is_alive() and p.exitcode != 0:
+                raise RuntimeError(f"training process for {g} failed (exit code {p.exitcode}); "
+                                   f"its log is {log}. Rerun to resume from the last checkpoint.")
+        ready = [j for j in pending if _checkpoint_complete(cfg, *j)]
+        for m, r in ready:
+            episodes = eval_episodes(cfg, data, rounds=r > 0)
+            evaluate_method(cfg, m, load_policy(cfg, m, round_=r), data, progress,
+                            episodes=episodes)
+            pending.remove((m, r))
+        alive = any(p.is_alive() for p, _, _ in procs)
+        if not pending and not alive:
+            return
+        if not alive and not ready:
+            raise RuntimeError(f"the training processes ended without the checkpoints of "
+                               f"{pending}: rerun to resume")
+        if not ready:
+            time.sleep(poll_s)
 
 
 def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for=None,
@@ -495,8 +554,10 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
 
     With ``cfg.train_workers > 1`` the methods train in that many processes at once
     (:func:`training_groups`; their logs go to ``run_dir(cfg)/train_<i>.log``, and
-    ``callbacks_for`` is not called); this process evaluates the Demo policy meanwhile and then
-    loads everything from the cache.
+    ``callbacks_for`` is not called); this process evaluates the Demo policy meanwhile, then
+    each BC pre-training whose process goes on with DAgger rounds and the DAgger rounds before
+    the last as their checkpoints complete (:func:`_parent_jobs`), and then loads everything
+    from the cache. Which process evaluates a policy changes no number.
     """
     import multiprocessing as mp
 
@@ -505,17 +566,21 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
     if cfg.train_workers > 1:
         groups = training_groups(cfg, methods, cfg.train_workers)
         sub = dataclasses.replace(cfg, eval_workers=max(1, cfg.eval_workers // len(groups)))
+        jobs = _parent_jobs(cfg, groups)
+        parent_evaluates = sorted({m for m, r in jobs if r == 0})
         ctx = mp.get_context("spawn")
         procs = []
         for i, g in enumerate(groups):
             log = run_dir(cfg) / f"train_{i}.log"
-            p = ctx.Process(target=_train_group, args=(sub, g, str(log)), daemon=False)
+            p = ctx.Process(target=_train_group, args=(sub, g, str(log), parent_evaluates),
+                            daemon=False)
             p.start()
             procs.append((p, g, log))
             if progress:
                 print(f"process {i}: {', '.join(g)} (log: {log})", flush=True)
         try:
             evals = [evaluate_demo(sub, data, progress)]
+            _run_parent_jobs(sub, data, jobs, procs, progress)
             for p, g, log in procs:
                 p.join()
                 if p.exitcode != 0:
@@ -533,7 +598,7 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
         trained[m] = train_method(cfg, m, data, callbacks_for, progress)
         evals.append(evaluate_method(cfg, m, trained[m].net, data, progress))
     evals = pd.concat(evals, ignore_index=True)
-    rounds = by_round(cfg, evals, data, progress) if cfg.eval_dagger_rounds else None
+    rounds = by_round(cfg, evals, data, progress)
     return Results(evals, trained, rounds)
 
 
