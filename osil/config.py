@@ -447,7 +447,8 @@ class StackingConfig:
     data_scale: str = "small"
     """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
     methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state")
-    """Variants (default: the paper's four; the Demo policy is always evaluated): ``bc`` (full demonstration, behavioural cloning), ``dagger`` (full, DAgger),
+    """Variants (default: the paper's four; the Demo policy is always evaluated): ``bc`` (full
+    demonstration, behavioural cloning), ``dagger`` (full, DAgger),
     ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger), all four with
     ``action_head``; ``bc_continuous`` / ``dagger_continuous`` and ``bc_discrete`` /
     ``dagger_discrete`` (``bc`` / ``dagger`` with the l2 / the cross-entropy head whatever

@@ -5,8 +5,8 @@ and the particle budget curve's reading of a learning curve."""
 from __future__ import annotations
 
 import math
-from pathlib import Path
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 import pandas as pd

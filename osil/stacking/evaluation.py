@@ -538,7 +538,7 @@ def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
 
 __all__ = [
     "NetSpec", "PART_EPISODES", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
-    "episodes_per_cell", "evaluate_stagewise", "make_episodes", "stagewise_episodes", "outcome_breakdown", "run_episodes",
-    "run_episodes_in_parts", "run_lockstep",
-    "stagewise_curves", "success_table",
+    "episodes_per_cell", "evaluate_stagewise", "make_episodes", "outcome_breakdown",
+    "run_episodes", "run_episodes_in_parts", "run_lockstep", "stagewise_curves",
+    "stagewise_episodes", "success_table",
 ]

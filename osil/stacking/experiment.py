@@ -620,7 +620,8 @@ def __getattr__(name):
 __all__ = [
     "METHODS", "PRETTY", "Results", "StackingData", "TrainResult", "bc_partner", "by_round",
     "checkpoint_path", "evaluate_demo", "evaluate_earlier_rounds", "evaluate_method",
-    "data_identity", "eval_episodes", "evaluation_path", "load_data", "load_policy", "model_meta", "net_config",
+    "data_identity", "eval_episodes", "evaluation_path", "load_data", "load_policy",
+    "model_meta", "net_config",
     "rollouts_path", "run", "run_dir", "run_key", "task_layouts", "train_method",
     "training_groups", "training_device", *_REPORT,
 ]

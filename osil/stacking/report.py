@@ -54,9 +54,8 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     ``evaluation`` (full episodes per method, and ``demo``), ``earlier rounds`` (full episodes
     of the by-round evaluations).
     """
-    from osil.stacking.task import STEPS_PER_STAGE
-
     from osil.stacking.dataset import task_name
+    from osil.stacking.task import STEPS_PER_STAGE
 
     methods = resolve_methods(cfg, methods or cfg.methods)
     lays = task_layouts(cfg)
@@ -336,7 +335,8 @@ def plot_success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame, axes=N
 
 
 __all__ = [
-    "COMPARISONS", "beside_paper", "breakdown_beside_paper", "compare_methods", "head_comparison", "plot_stagewise_curves",
+    "COMPARISONS", "beside_paper", "breakdown_beside_paper", "compare_methods",
+    "head_comparison", "plot_stagewise_curves",
     "plot_success_by_iterations", "plot_success_by_stages", "rates_long",
     "success_by_iterations", "success_by_stages", "workload",
 ]
