@@ -668,3 +668,87 @@ def _stacking_presets() -> dict[str, StackingConfig]:
 
 
 register("stacking", StackingConfig, _stacking_presets())
+
+
+@dataclass(frozen=True)
+class StackingStudiesConfig:
+    """Notebook 04's studies of trained block-stacking policies (``osil.stacking.studies``):
+    ensembles (Table 5), relabellings (Table 6), one execution watched (Figures 4, 8-11),
+    rollout videos. Training and the main evaluation come from the ``stacking`` config of
+    ``stacking_scale``; nothing here changes a policy."""
+
+    stacking_scale: str = "small"
+    """Scale of the ``stacking`` config whose trained policies (and main evaluation) are
+    studied."""
+    method: str = "dagger"
+    """The policy studied (the paper: DAGGER on the full demonstration)."""
+    ensemble_sizes: tuple[int, ...] = (1, 2, 5, 10, 20)
+    """Downsampled copies of the demonstration per ensemble (Table 5); the main evaluation's
+    size is read from its cached rows."""
+    ensemble_min_episodes_per_cell: int = 30
+    """Episodes per number of stages (training and test tasks pooled, as in Table 5) of each
+    ensemble size: the first ones of the main evaluation's, the same for every size
+    (paired)."""
+    relabel_layout: str = "abcd"
+    """The training task whose relabellings are evaluated (Table 6: the 24 of ``abcd``)."""
+    relabel_demos_per_task: int = 10
+    """New demonstrations collected per relabelling to condition on."""
+    relabel_episodes_per_task: int = 30
+    """Evaluation episodes per relabelling (episode e conditions on demonstration e mod n)."""
+    attention_layout: str | None = "ab cde fg hij"
+    """The task of the watched execution (Figures 4, 8-11: a test task of the default split);
+    None: the first test task of the data."""
+    attention_episode: int = 0
+    """Which of the main evaluation's episodes of that task is watched (its initial state and
+    conditioning demonstration)."""
+    videos: bool = True
+    """Write MP4 rollout videos (a success and one per failure class found)."""
+    video_height: int = 180
+    """Height in pixels of each half of a video (the width is 4/3 of it)."""
+    video_fps: int = 25
+    """Frames per second of the videos (the control rate is 25 Hz: real time)."""
+
+    def __post_init__(self):
+        from osil.stacking.layouts import Layout, LayoutError
+        from osil.stacking.methods import METHODS
+
+        _choice(self, "stacking_scale", SCALES)
+        _choice(self, "method", tuple(METHODS))
+        _tuple(self, "ensemble_sizes", _positive_int, "ensemble sizes", unique=True)
+        _int(self, "ensemble_min_episodes_per_cell", 1)
+        for name in ("relabel_layout", "attention_layout"):
+            value = getattr(self, name)
+            if value is None and name == "attention_layout":
+                continue
+            try:
+                Layout.parse(value)
+            except (LayoutError, TypeError, AttributeError) as e:
+                raise ValueError(f"{_label(self, name)}: {value!r} is not a layout ({e}); "
+                                 "write towers top block first, e.g. 'ab cde'") from None
+        if Layout.parse(self.relabel_layout).num_blocks > 6:
+            raise ValueError(f"{_label(self, 'relabel_layout')}: {self.relabel_layout!r} has "
+                             "more than 6 blocks, so more than 720 relabellings; pick a "
+                             "smaller task")
+        _int(self, "relabel_demos_per_task", 1)
+        _int(self, "relabel_episodes_per_task", 1)
+        _int(self, "attention_episode", 0)
+        _bool(self, "videos")
+        _int(self, "video_height", 48)
+        _int(self, "video_fps", 1)
+
+
+def _stacking_studies_presets() -> dict[str, StackingStudiesConfig]:
+    small = StackingStudiesConfig()
+    ci = dataclasses.replace(
+        small, stacking_scale="ci", ensemble_sizes=(1, 2), ensemble_min_episodes_per_cell=2,
+        relabel_layout="ab c", relabel_demos_per_task=1, relabel_episodes_per_task=1,
+        attention_layout=None, video_height=72,
+    )
+    paper = dataclasses.replace(
+        small, stacking_scale="paper", ensemble_min_episodes_per_cell=100,
+        relabel_episodes_per_task=100,
+    )
+    return {"ci": ci, "small": small, "paper": paper}
+
+
+register("stacking_studies", StackingStudiesConfig, _stacking_studies_presets())

@@ -131,3 +131,34 @@ class Outputs:
         atomic_write_text(md_path, md + "\n")
         self._record([csv_path.name, md_path.name], "table", caption)
         return [csv_path, md_path]
+
+    def save_video(self, frames, name: str, caption: str = "", fps: float = 25.0) -> Path:
+        """Save ``frames`` ((H, W, 3) uint8 arrays, H and W even) as ``<name>.mp4`` (H.264
+        through imageio's ffmpeg plugin, ``imageio-ffmpeg``), written to a temporary file and
+        moved into place."""
+        import imageio.v2 as imageio
+
+        from osil.io import temp_path_for
+
+        if not len(frames):
+            raise ValueError(f"video {name!r} has no frames")
+        path = self.directory / f"{name}.mp4"
+        reserved = temp_path_for(path)
+        tmp = reserved.with_suffix(".mp4")  # ffmpeg picks the container by the suffix
+        try:
+            imageio.mimsave(tmp, [_even(f) for f in frames], fps=fps, codec="libx264",
+                            quality=6, macro_block_size=1)
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
+            reserved.unlink(missing_ok=True)
+        self._record([path.name], "video", caption)
+        return path
+
+
+def _even(frame):
+    """``frame`` cropped to even height and width (H.264 with yuv420p needs both)."""
+    import numpy as np
+
+    f = np.asarray(frame, np.uint8)
+    return f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2]

@@ -94,3 +94,40 @@ def video(frames, path: str | os.PathLike, *, fps: float = 25.0) -> str:
             warnings.warn(f"no video plugin for this format ({e}); writing {path}", stacklevel=2)
     imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
     return path
+
+
+def side_by_side(left, right, titles: tuple[str, str] | None = None, gap: int = 4
+                 ) -> list[np.ndarray]:
+    """Two frame sequences as one: ``left[i]`` beside ``right[i]``, the shorter sequence
+    holding its last frame; ``titles`` are written in a bar above each half. The frames of a
+    sequence share one shape; the two halves may differ in width, not in height."""
+    if not len(left) or not len(right):
+        raise ValueError("side_by_side needs at least one frame on each side")
+    h = {np.asarray(f).shape[0] for f in (*left, *right)}
+    if len(h) != 1:
+        raise ValueError(f"frames of different heights {sorted(h)}: render both sides at one "
+                         "height")
+    n = max(len(left), len(right))
+    bar = 18 if titles else 0
+    out = []
+    for i in range(n):
+        a = np.asarray(left[min(i, len(left) - 1)], np.uint8)
+        b = np.asarray(right[min(i, len(right) - 1)], np.uint8)
+        sep = np.full((a.shape[0], gap, 3), 255, np.uint8)
+        img = np.concatenate([a, sep, b], axis=1)
+        if titles:
+            img = np.concatenate([np.full((bar, img.shape[1], 3), 255, np.uint8), img], axis=0)
+            img = _write(img, [(4, 2, titles[0]), (a.shape[1] + gap + 4, 2, titles[1])])
+        out.append(img)
+    return out
+
+
+def _write(img: np.ndarray, texts) -> np.ndarray:
+    """``img`` with each ``(x, y, text)`` written in black."""
+    from PIL import Image, ImageDraw
+
+    pil = Image.fromarray(img)
+    draw = ImageDraw.Draw(pil)
+    for x, y, text in texts:
+        draw.text((x, y), text, fill=(0, 0, 0))
+    return np.asarray(pil)

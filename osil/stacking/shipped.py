@@ -1,0 +1,219 @@
+"""Trained stacking policies that ship with the repository, so that a fresh clone can watch
+and study them in minutes instead of training for hours.
+
+Layout (``policies/stacking/<scale>/``, committed):
+
+* ``<method>.pt``: the acting weights of ``method``'s final policy (its weight average when the
+  run kept one) with the checkpoint metadata and the run key, in the checked file format
+  (:func:`osil.io.atomic_write_checked`: a damaged file is refused, not read);
+* ``evaluations.csv.gz``: the main evaluation, one row per (method, episode) incl. the Demo
+  policy, what Figure 6 and the claims table read;
+* ``card.json`` and ``README.md``: the card: the config, the run key (data key and code
+  version), the commit, and per method its iterations, training time and evaluation summary.
+
+A shipped policy is used only for the run it came from: :func:`load_policy` takes the cache's
+checkpoint first, then the shipped one if the shipped run key equals ``run_key(cfg)`` (the
+training fields, the data's key and the learning code's version), and otherwise says what
+differs and returns None, so the caller trains. Writing them is :func:`ship`'s job, after a
+run of notebook 03.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import pandas as pd
+import torch
+
+from osil.config import StackingConfig, config_dict
+from osil.io import (
+    atomic_write_bytes,
+    atomic_write_checked,
+    atomic_write_text,
+    read_checked,
+    repo_root,
+)
+from osil.stacking import experiment as X
+from osil.stacking.network import StackingPolicyNet
+from osil.train import load_checkpoint
+
+# Evaluation columns kept in the shipped file (everything a table or figure reads).
+EVAL_COLUMNS = ("method", "task", "layout", "split", "stages", "blocks", "episode", "demo_slot",
+                "seed", "start_stage", "outcome", "success", "steps", "stages_completed")
+
+
+def shipped_dir(scale: str) -> Path:
+    return repo_root() / "policies" / "stacking" / scale
+
+
+def _differences(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
+    """The keys (dotted) where two nested dicts differ."""
+    out = []
+    for k in sorted(set(a) | set(b), key=str):
+        x, y = a.get(k), b.get(k)
+        if isinstance(x, Mapping) and isinstance(y, Mapping):
+            out += _differences(x, y, f"{prefix}{k}.")
+        elif x != y:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def card(scale: str) -> dict | None:
+    path = shipped_dir(scale) / "card.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def why_not_shipped(cfg: StackingConfig, scale: str) -> str | None:
+    """None if the policies shipped for ``scale`` were trained by exactly ``cfg``'s run (same
+    run key), else why not."""
+    c = card(scale)
+    if c is None:
+        return f"no policies are shipped for {scale!r} ({shipped_dir(scale)})"
+    want = json.loads(json.dumps(X.run_key(cfg)))
+    diff = _differences(c["run_key"], want)
+    if diff:
+        return (f"the policies shipped for {scale!r} were trained by another run: it differs "
+                f"in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''} (a config field, "
+                "the data or the learning code changed since they were shipped)")
+    return None
+
+
+def load_policy(cfg: StackingConfig, method: str, scale: str | None = None,
+                verbose: bool = True) -> StackingPolicyNet | None:
+    """``method``'s final policy for ``cfg``: the cache's checkpoint if it is complete, else
+    the shipped one for ``scale`` (default ``cfg.data_scale``) if it was trained by ``cfg``'s
+    run; None (and, with ``verbose``, why) when neither exists, so the caller trains."""
+    r = X.rounds_of(cfg, method)
+    if X._checkpoint_complete(cfg, method, r):
+        return X.load_policy(cfg, method)
+    scale = scale or cfg.data_scale
+    why = why_not_shipped(cfg, scale)
+    path = shipped_dir(scale) / f"{method}.pt"
+    if why is None and not path.exists():
+        why = f"no shipped policy for {method!r} in {shipped_dir(scale)}"
+    if why is not None:
+        if verbose:
+            print(f"{method}: not in the cache, and {why}")
+        return None
+    payload = torch.load(io.BytesIO(read_checked(path)), map_location="cpu", weights_only=False)
+    meta = X.model_meta(cfg, method, r)
+    if payload.get("meta") != meta:
+        raise ValueError(f"{path} holds a policy for {payload.get('meta')}, not {meta}: the "
+                         "shipped files are inconsistent; ship them again")
+    if payload.get("run_key") != json.loads(json.dumps(X.run_key(cfg))):
+        raise ValueError(f"{path} was trained by another run than its card says: ship again")
+    net = StackingPolicyNet(X.net_config(cfg, method))
+    net.load_state_dict(payload["state"])
+    return net.eval()
+
+
+def load_evaluations(cfg: StackingConfig, scale: str | None = None) -> pd.DataFrame | None:
+    """The shipped main evaluation of ``cfg``'s run (one row per method and episode), or None
+    if none was shipped for that run."""
+    scale = scale or cfg.data_scale
+    if why_not_shipped(cfg, scale) is not None:
+        return None
+    path = shipped_dir(scale) / "evaluations.csv.gz"
+    return pd.read_csv(path) if path.exists() else None
+
+
+def main_evaluations(cfg: StackingConfig, data: X.StackingData,
+                     methods: Sequence[str] | None = None, scale: str | None = None
+                     ) -> pd.DataFrame | None:
+    """The main evaluation of ``cfg``'s run (``methods``, default ``cfg.methods``, and the Demo
+    policy): from the cache where every one is cached, else the shipped file of that run, else
+    None (run notebook 03)."""
+    from osil.io import load_pickle
+    from osil.stacking import evaluation as EV
+    from osil.stacking.studies import policy_spec
+
+    methods = list(methods or cfg.methods)
+    episodes = X.eval_episodes(cfg, data)
+    parts = []
+    for m in methods:
+        net = load_policy(cfg, m, scale, verbose=False)
+        path = None if net is None else X.evaluation_path(cfg, m, policy_spec(cfg, m, net),
+                                                           episodes)
+        if path is None or not path.exists():
+            parts = None
+            break
+        parts.append(load_pickle(path))
+    demo = X.evaluation_path(cfg, "demo", EV.ScriptedSpec(data.data_config.noise_std), episodes)
+    if parts is not None and demo.exists():
+        ev = pd.concat([*parts, load_pickle(demo)], ignore_index=True)
+        return ev[[c for c in EVAL_COLUMNS if c in ev.columns]]
+    shipped = load_evaluations(cfg, scale)
+    if shipped is None:
+        return None
+    keep = shipped["method"].isin([*methods, "demo"])
+    return shipped[keep].reset_index(drop=True)
+
+
+def ship(cfg: StackingConfig, results: X.Results, scale: str, commit: str,
+         methods: Sequence[str] | None = None) -> Path:
+    """Write the final policies of ``results`` (a cached run of ``cfg``) and its evaluation
+    into :func:`shipped_dir` ``(scale)``, with their card; returns the folder."""
+    out = shipped_dir(scale)
+    out.mkdir(parents=True, exist_ok=True)
+    key = json.loads(json.dumps(X.run_key(cfg)))
+    methods = list(methods or results.trained)
+    ev = results.evaluations
+    summary = {}
+    for m in methods:
+        r = X.rounds_of(cfg, m)
+        payload = load_checkpoint(X.checkpoint_path(cfg, m, r), X.model_meta(cfg, m, r))
+        state = payload.get("ema") if cfg.ema_decay and payload.get("ema") is not None \
+            else payload["model"]
+        buf = io.BytesIO()
+        torch.save({"meta": X.model_meta(cfg, m, r), "run_key": key,
+                    "state": {k: v.detach().cpu().clone() for k, v in state.items()},
+                    "iteration": int(payload.get("iteration", 0))}, buf)
+        atomic_write_checked(out / f"{m}.pt", buf.getbuffer())
+        tr = results.trained.get(m)
+        rows = ev[ev["method"] == m]
+        summary[m] = {
+            "round": r, "iterations": int(tr.history["iteration"].max()) if tr else None,
+            "train_minutes": round(tr.train_seconds / 60, 1) if tr else None,
+            "episodes": int(len(rows)),
+            "success": round(float(rows["success"].mean()), 4) if len(rows) else None,
+        }
+    cols = [c for c in EVAL_COLUMNS if c in ev.columns]
+    buf = io.BytesIO()
+    ev[cols].to_csv(buf, index=False, compression={"method": "gzip", "mtime": 0})
+    atomic_write_bytes(out / "evaluations.csv.gz", buf.getvalue())
+    info = {"scale": scale, "commit": commit, "config": config_dict(cfg), "run_key": key,
+            "methods": summary}
+    atomic_write_text(out / "card.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
+    atomic_write_text(out / "README.md", _card_markdown(info, ev))
+    return out
+
+
+def _card_markdown(info: dict, ev: pd.DataFrame) -> str:
+    from osil.stacking.evaluation import success_table
+
+    lines = [f"# Shipped block-stacking policies, `{info['scale']}`", "",
+             f"Trained by notebook 03 at commit `{info['commit']}`; loaded by "
+             "`osil.stacking.shipped.load_policy` only for a run with the same key "
+             "(`card.json`: config, data key, learning-code version).", "",
+             "| method | round | iterations | training (min) | episodes | success |",
+             "|---|---|---|---|---|---|"]
+    for m, s in info["methods"].items():
+        succ = "" if s["success"] is None else f"{100 * s['success']:.1f}%"
+        lines.append(f"| {m} | {s['round']} | {s['iterations']} | {s['train_minutes']} | "
+                     f"{s['episodes']} | {succ} |")
+    lines += ["", "Success by split and number of stages (95% Wilson interval, episodes):", ""]
+    t = success_table(ev, by=("method", "split", "stages"))
+    lines.append("| method | split | stages | success | interval | episodes |")
+    lines.append("|---|---|---|---|---|---|")
+    for (m, split, st), row in t.iterrows():
+        lines.append(f"| {m} | {split} | {st} | {100 * row['success']:.1f}% | "
+                     f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}] | "
+                     f"{int(row['episodes'])} |")
+    return "\n".join(lines) + "\n"
+
+
+__all__ = ["EVAL_COLUMNS", "card", "load_evaluations", "load_policy", "main_evaluations",
+           "ship", "shipped_dir", "why_not_shipped"]

@@ -1,0 +1,460 @@
+"""Studies of trained stacking policies (osil.stacking.studies) and the tests behind them
+(osil.significance): ensembles on paired episodes, relabellings, one episode watched."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from osil import significance as SG
+from osil.stacking import evaluation as EV
+from osil.stacking import studies as S
+from osil.stacking.network import StackingNetConfig
+from osil.stacking.policy import build_net, collate_demos
+
+TINY = dict(D=16, heads=2, nbr_heads=2, hidden=(32, 32), action_head="discrete",
+            max_frames_per_stage=3, dropout_p=0.8)
+
+
+# ------------------------------------------------------------------------------ significance
+
+def test_paired_difference_counts_the_four_kinds_of_pair():
+    d = SG.paired_difference([1, 1, 0, 0, 1, 1], [1, 0, 0, 1, 0, 1])
+    assert (d.both, d.a_only, d.b_only, d.neither) == (2, 2, 1, 1)
+    assert d.difference == pytest.approx(1 / 6)
+    lo, hi = d.interval
+    assert lo < d.difference < hi
+    from scipy.stats import binomtest
+
+    assert d.p_value == pytest.approx(binomtest(2, 3, 0.5).pvalue)
+    same = SG.paired_difference([1, 0, 1], [1, 0, 1])
+    assert same.difference == 0 and same.p_value == 1.0
+    assert same.interval[0] < 0 < same.interval[1]
+    with pytest.raises(ValueError, match="equal-length"):
+        SG.paired_difference([1, 0], [1])
+
+
+def test_the_paired_interval_covers_the_true_difference_at_about_95_percent():
+    """Correlated pairs (as two ensemble sizes on the same episodes are): the interval holds
+    the true difference in ~95% of simulated experiments, and is narrower than the interval
+    that ignores the pairing."""
+    from osil.stats import Rate, difference_interval
+
+    rng = np.random.default_rng(0)
+    n, trials, hits, narrower = 80, 2000, 0, 0
+    # latent episode difficulty shared by both policies: strong positive correlation
+    for _ in range(trials):
+        u = rng.random(n)
+        a, b = u < 0.8, u < 0.7  # p_A = 0.8, p_B = 0.7, A solves whatever B solves
+        flip = rng.random(n) < 0.1  # some independent noise on A
+        a = np.where(flip, rng.random(n) < 0.8, a)
+        true = 0.8 - 0.7
+        d = SG.paired_difference(a, b)
+        lo, hi = d.interval
+        hits += lo <= true <= hi
+        ilo, ihi = difference_interval(Rate(int(a.sum()), n), Rate(int(b.sum()), n))
+        narrower += (hi - lo) < (ihi - ilo)
+    assert 0.93 <= hits / trials <= 0.985
+    assert narrower / trials > 0.9
+
+
+def test_homogeneity_statistic_is_pearsons_and_its_p_values_agree():
+    from scipy.stats import chi2_contingency
+
+    s, n = [40, 45, 38, 50], [50, 55, 48, 60]
+    h = SG.homogeneity_test(s, n, simulations=4000, seed=1)
+    table = np.array([s, np.subtract(n, s)]).T
+    stat, p, dof, _ = chi2_contingency(table, correction=False)
+    assert h.statistic == pytest.approx(stat) and h.dof == dof == 3
+    assert h.p_value == pytest.approx(p)
+    assert abs(h.p_monte_carlo - p) < 0.05  # large expected counts: the two agree
+    assert SG.homogeneity_test(s, n, simulations=4000, seed=1) == h  # seeded
+
+
+def test_homogeneity_detects_unequal_rates_and_keeps_its_size_under_equal_ones():
+    rng = np.random.default_rng(3)
+    unequal = SG.homogeneity_test([95, 60, 90], [100, 100, 100], simulations=2000)
+    assert unequal.p_value < 1e-6 and unequal.p_monte_carlo < 1e-3
+    # equal true rates near 100% (few expected failures): the Monte Carlo test rejects at 5%
+    # in about 5% of experiments
+    rejections = 0
+    for i in range(200):
+        s = rng.binomial(30, 0.95, size=24)
+        rejections += SG.homogeneity_test(s, [30] * 24, simulations=500, seed=i).p_monte_carlo \
+            < 0.05
+    assert rejections / 200 < 0.1
+
+
+def test_homogeneity_refuses_bad_counts():
+    with pytest.raises(ValueError, match="at least two groups"):
+        SG.homogeneity_test([3], [4])
+    with pytest.raises(ValueError, match="0 <= successes <= n"):
+        SG.homogeneity_test([5, 1], [4, 4])
+
+
+# ------------------------------------------------------------------------------ one episode
+
+def layout_demo(layout: str, seed: int):
+    from osil.stacking.dataset import episode_to_demo
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.task import load
+
+    env = load(layout, seed=seed)
+    ep = run_episode(env, ScriptedPolicy.for_env(env))
+    return episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"])
+
+
+@pytest.fixture(scope="module")
+def real_demos():
+    return {"ab_c": [layout_demo("ab c", 0), layout_demo("ab c", 1)]}
+
+
+def test_embedded_frames_are_the_frames_the_network_embeds(real_demos):
+    demo = real_demos["ab_c"][0]
+    net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
+    frames = S.embedded_frames(net, demo, copies=3, seed=7)
+    d, ends = collate_demos([demo])
+    sel = net.prepare_demo(d, torch.Generator().manual_seed(7), 3, ends)
+    assert frames.shape == tuple(sel.mask.shape)
+    for k in range(3):
+        real = frames[k][frames[k] >= 0]
+        assert np.all(np.diff(real) > 0) and real.max() < d.blocks.shape[1]
+        torch.testing.assert_close(sel.blocks[k][sel.mask[k]], d.blocks[0, real],
+                                   rtol=0, atol=0)
+    # bounded per stage: at most 3 frames within each stage
+    se = demo.extras["stage_ends"]
+    assert np.sum(frames[0][frames[0] >= 0] <= se[0]) <= 3
+
+
+def test_watching_an_episode_runs_the_evaluations_episode(real_demos):
+    net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
+    spec = EV.NetSpec.from_net(net, copies=2, seed=5)
+    eps = EV.make_episodes(real_demos, 2, seed=0)
+    rows, _ = EV.run_episodes(spec, eps, batch_envs=2)
+    for ep, row in zip(eps, rows):
+        w = S.watch_episode(spec, ep)
+        for k in ("outcome", "success", "steps", "stages_completed"):
+            assert w.row[k] == row[k], k
+        steps, K, H = row["steps"], 2, TINY["heads"]
+        t = w.demo_frames.shape[1]
+        assert w.attention["temporal/0"].shape == (steps, K, H, t)
+        assert w.attention["final"].shape == (steps, K, 2, H, 3)
+        rows_sum = w.attention["temporal/0"].sum(-1)
+        np.testing.assert_allclose(rows_sum, 1.0, rtol=1e-4)  # weights over frames sum to 1
+        assert w.demo_stage_ends == [int(x) for x in ep["demo"].extras["stage_ends"]]
+
+
+def test_watching_a_one_stage_episode_stops_after_its_stage(real_demos):
+    net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
+    spec = EV.NetSpec.from_net(net, copies=1, seed=5)
+    eps = EV.stagewise_episodes(real_demos, 1, seed=0)
+    rows, _ = EV.run_episodes(spec, eps, batch_envs=1)
+    w = S.watch_episode(spec, eps[0])
+    assert (w.row["outcome"], w.row["steps"]) == (rows[0]["outcome"], rows[0]["steps"])
+
+
+@pytest.mark.slow
+def test_rendered_frames_and_key_frames_of_a_watched_episode(real_demos):
+    from osil.stacking.render import gl_available, gl_unavailable_reason
+
+    if not gl_available():
+        pytest.skip(gl_unavailable_reason())
+    net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
+    spec = EV.NetSpec.from_net(net, copies=1, seed=5)
+    ep = EV.make_episodes(real_demos, 1, seed=0)[0]
+    w = S.watch_episode(spec, ep, render=True, height=60, width=80)
+    assert len(w.frames) == w.row["steps"] + 1 and w.frames[0].shape == (60, 80, 3)
+    keys = S.key_frames(w)
+    assert keys[0][0] == "start" and len(keys) == 1 + len(w.row["stage_ends"]) + (
+        0 if w.row["success"] else 1)
+    plain = S.watch_episode(spec, ep, render=True, height=60, width=80, label_blocks=False)
+    assert not np.array_equal(plain.frames[0], w.frames[0])  # the letters are drawn
+    with pytest.raises(ValueError, match="render=True"):
+        S.key_frames(S.watch_episode(spec, ep))
+
+
+# ------------------------------------------------------------------------------ with ci data
+
+@pytest.fixture(scope="module")
+def ci_cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("ci_cache")
+
+
+def _ci(monkeypatch, ci_cache):
+    from osil.config import load_config
+    from osil.stacking import experiment as X
+
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(ci_cache))
+    cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1)
+    data = X.load_data(cfg, progress=False)
+    net = build_net(X.net_config(cfg, "dagger"), data.train, 0, 2, 4)
+    return cfg, data, net
+
+
+@pytest.mark.slow
+def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci_cache):
+    from osil.stacking import experiment as X
+
+    cfg, data, net = _ci(monkeypatch, ci_cache)
+    per = S.ensemble_episodes(cfg, data, min_per_cell=3)
+    full = X.eval_episodes(cfg, data)
+    assert all(per[t] <= full[t] for t in per)
+    main = X.evaluate_method(cfg, "dagger", net, data, progress=False)  # cfg.ensemble = 2
+    real_evaluate = EV.evaluate
+
+    def no_main_size(spec, *a, **kw):
+        assert spec.copies != cfg.ensemble, "the main evaluation's size was run again"
+        return real_evaluate(spec, *a, **kw)
+
+    monkeypatch.setattr(EV, "evaluate", no_main_size)
+    sweep = S.ensemble_sweep(cfg, data, "dagger", sizes=(1, 2), min_per_cell=3, net=net,
+                             progress=False)
+    key = list(S.EPISODE_KEY)
+    one = sweep[sweep["copies"] == 1].set_index(key).sort_index()
+    two = sweep[sweep["copies"] == 2].set_index(key).sort_index()
+    assert one.index.equals(two.index) and len(one) == sum(per.values())
+    cols = ["outcome", "success", "steps", "seed"]
+    ref = main.set_index(key).loc[two.index, cols]
+    pd.testing.assert_frame_equal(two[cols], ref)  # the main rows, taken not rerun
+    table = S.ensemble_table(sweep)
+    assert set(table.columns.get_level_values("copies")) == {1, 2}
+    pairs = S.ensemble_pairs(sweep, reference=1)
+    assert pairs["pairs"].sum() == len(one)
+    with pytest.raises(ValueError, match="include it"):
+        S.ensemble_pairs(sweep, reference=5)
+
+
+@pytest.mark.slow
+def test_relabelled_demonstrations_show_their_own_layout_and_are_evaluated(monkeypatch,
+                                                                          ci_cache):
+    from osil.stacking.layouts import Layout
+
+    cfg, data, net = _ci(monkeypatch, ci_cache)
+    demos = S.relabelled_demos(cfg, "ab c", demos_per_task=1, progress=False)
+    assert sorted(demos) == sorted(str(x).replace(" ", "_") for x in
+                                   Layout.parse("ab c").permutations())
+    assert len(demos) == 6
+    for task, ds in demos.items():
+        lay = Layout.parse(task.replace("_", " "))
+        (src, dst), = lay.stages
+        last = ds[0].obs["block_rel"][-1]  # (N, 3) relative to the gripper
+        dz = last[src, 2] - last[dst, 2]
+        assert 0.03 < dz < 0.07 and np.abs(last[src, :2] - last[dst, :2]).max() < 0.02, task
+    rows = S.evaluate_relabellings(cfg, demos, "dagger", episodes_per_task=1, net=net,
+                                   progress=False)
+    assert sorted(rows["task"]) == sorted(demos) and len(rows) == 6
+
+    def must_not_run(*a, **kw):
+        raise AssertionError("a cached relabelling evaluation was run again")
+
+    monkeypatch.setattr(EV, "evaluate", must_not_run)
+    again = S.evaluate_relabellings(cfg, demos, "dagger", episodes_per_task=1, net=net,
+                                    progress=False)
+    pd.testing.assert_frame_equal(again, rows)
+    table = S.relabelling_table(rows)
+    assert table["episodes"].sum() == 6
+
+
+@pytest.mark.slow
+def test_a_replayed_demonstration_is_the_stored_one(monkeypatch, ci_cache):
+    from osil.config import load_config
+    from osil.stacking.dataset import load_dataset
+    from osil.stacking.render import gl_available
+
+    cfg, data, _ = _ci(monkeypatch, ci_cache)
+    held = load_dataset(load_config("stacking_data", "ci"), "heldout", progress=False)
+    task = sorted(held)[0]
+    demo = held[task][1]
+    render = gl_available()
+    frames = S.replay_demonstration(cfg, "heldout", task, 1, stored=demo, render=render,
+                                    height=48, width=64)
+    if render:
+        assert len(frames) == demo.actions.shape[0] + 1
+    with pytest.raises(RuntimeError, match="differs from the stored one"):
+        S.replay_demonstration(cfg, "heldout", task, 0, stored=demo, render=False)
+    with pytest.raises(ValueError, match="no index"):
+        S.replay_demonstration(cfg, "heldout", task, 99, render=False)
+
+
+# ------------------------------------------------------------------------------ claims
+
+def _pairs_evals(a: str, b: str, succ_a, succ_b, stages=2):
+    n = len(succ_a)
+    base = {"task": "ab_c", "start_stage": 0, "stages": stages, "split": "train"}
+    rows = [{**base, "method": a, "episode": i, "success": bool(s),
+             "outcome": "success" if s else "manipulation failure"} for i, s in enumerate(succ_a)]
+    rows += [{**base, "method": b, "episode": i, "success": bool(s),
+              "outcome": "success" if s else "recoverable failure"} for i, s in enumerate(succ_b)]
+    assert n == len(succ_b)
+    return pd.DataFrame(rows)
+
+
+def test_claim_verdicts_follow_the_intervals():
+    from osil import claims as C
+
+    rng = np.random.default_rng(0)
+    same = rng.random(2000) < 0.8
+    assert C.claim_bc_vs_dagger(_pairs_evals("bc", "dagger", same, same))[0] == C.HOLDS
+    worse = same & (rng.random(2000) < 0.7)
+    assert C.claim_bc_vs_dagger(_pairs_evals("bc", "dagger", worse, same))[0] == C.FAILS
+    few = same[:12]
+    assert C.claim_bc_vs_dagger(_pairs_evals("bc", "dagger", few, few))[0] == C.UNSURE
+    long = _pairs_evals("dagger", "final_state", same, worse, stages=6)
+    assert C.claim_full_vs_final(long)[0] == C.HOLDS
+    assert C.claim_full_vs_final(_pairs_evals("dagger", "final_state", worse, same, 6))[0] \
+        == C.FAILS
+    short = _pairs_evals("dagger", "final_state", same, worse, stages=2)  # not 5+ stages
+    assert C.claim_full_vs_final(short)[0] == C.UNSURE
+    assert C.claim_full_vs_snapshot(_pairs_evals("dagger", "snapshot", same, same))[0] \
+        == C.HOLDS
+    assert C.claim_full_vs_snapshot(_pairs_evals("dagger", "snapshot", worse, same))[0] \
+        == C.FAILS
+
+
+def test_the_failure_claim_counts_manipulation_failures_among_failures():
+    from osil import claims as C
+
+    ev = _pairs_evals("dagger", "bc", [0] * 30 + [1] * 10, [1] * 40)
+    verdict, text = C.claim_failures(ev)
+    assert verdict == C.HOLDS and "n=30" in text  # 30 manipulation failures of 30 failures
+    ev = _pairs_evals("bc", "dagger", [1] * 40, [0] * 30 + [1] * 10)  # recoverable ones
+    assert C.claim_failures(ev)[0] == C.FAILS
+
+
+def test_the_particle_and_relabelling_claims():
+    from osil import claims as C
+
+    def particle(att_big, plain_big):
+        rows = []
+        for split in ("train", "test"):
+            for n, att, plain in ((2, 1.0, 1.0), (10, att_big, plain_big)):
+                rows += [{"architecture": "lstm_attention", "landmarks": n, "split": split,
+                          "success": att, "episodes": 100},
+                         {"architecture": "plain_lstm", "landmarks": n, "split": split,
+                          "success": plain, "episodes": 100},
+                         {"architecture": "final_state_attention", "landmarks": n,
+                          "split": split, "success": 0.99, "episodes": 400}]
+        return pd.DataFrame(rows)
+
+    assert C.claim_attention(particle(0.95, 0.05))[0] == C.HOLDS
+    assert C.claim_attention(particle(0.05, 0.95))[0] == C.FAILS
+    assert C.claim_attention(particle(0.50, 0.45))[0] == C.UNSURE
+    assert C.claim_final_state_particle(particle(1, 1))[0] == C.HOLDS
+    equal = pd.DataFrame({"success": [0.9] * 24, "episodes": [100] * 24,
+                          "ci_low": [0.83] * 24, "ci_high": [0.95] * 24})
+    assert C.claim_relabellings(equal, simulations=2000)[0] == C.HOLDS
+    unequal = equal.assign(success=[0.5] * 12 + [0.95] * 12)
+    assert C.claim_relabellings(unequal, simulations=2000)[0] == C.FAILS
+    table = C.check_claims()  # nothing given: every claim cannot tell
+    assert list(table.index) == [k for k, _, _ in C.CLAIMS]
+    assert set(table["verdict"]) == {C.UNSURE}
+
+
+def test_the_ensemble_claim_compares_the_gains_at_few_and_many_stages():
+    from osil import claims as C
+
+    def pairs(gain_few, gain_many, n=400):
+        rows = []
+        for s, g in ((1, gain_few), (2, gain_few), (5, gain_many), (6, gain_many)):
+            a_only, b_only = int(n * max(g, 0)) + 2, int(n * max(-g, 0)) + 2
+            d = SG.paired_difference([1] * a_only + [0] * b_only + [1] * (n - a_only - b_only),
+                                     [0] * a_only + [1] * b_only + [1] * (n - a_only - b_only))
+            rows.append({"copies": 10, "stages": s, **d.as_dict()})
+        return pd.DataFrame(rows).set_index(["copies", "stages"])
+
+    assert C.claim_ensembles(pairs(0.08, 0.0))[0] == C.HOLDS
+    assert C.claim_ensembles(pairs(0.0, 0.08))[0] == C.FAILS
+    assert C.claim_ensembles(pairs(0.01, 0.0, n=40))[0] == C.UNSURE
+    assert C.claim_ensembles(None)[0] == C.UNSURE
+
+
+# ------------------------------------------------------------------------------ pictures, config
+
+def test_side_by_side_holds_the_shorter_sequence_and_refuses_unequal_heights():
+    from osil.stacking.render import side_by_side
+
+    a = [np.full((10, 8, 3), i, np.uint8) for i in range(3)]
+    b = [np.full((10, 6, 3), 200, np.uint8)]
+    out = side_by_side(a, b, gap=2)
+    assert len(out) == 3 and out[0].shape == (10, 16, 3)
+    assert (out[2][:, :8] == 2).all() and (out[2][:, 10:] == 200).all()
+    titled = side_by_side(a, b, titles=("demo", "policy"))
+    assert titled[0].shape[0] > 10
+    with pytest.raises(ValueError, match="heights"):
+        side_by_side(a, [np.zeros((12, 6, 3), np.uint8)])
+
+
+def test_a_video_is_written_whole_and_recorded(tmp_path):
+    import imageio.v2 as imageio
+
+    from osil.figures import Outputs
+
+    out = Outputs("04_ensembles_failures.ipynb", "ci", {"seed": 0}, directory=tmp_path)
+    frames = [np.full((33, 45, 3), 10 * i, np.uint8) for i in range(7)]  # odd sizes: cropped
+    path = out.save_video(frames, "clip", "a test clip", fps=5)
+    back = imageio.mimread(path)
+    assert len(back) == 7 and back[0].shape == (32, 44, 3)
+    import json
+
+    entry = json.loads((tmp_path / "manifest.json").read_text())["clip.mp4"]
+    assert entry["kind"] == "video" and entry["files"] == ["clip.mp4"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [".manifest.lock", "clip.mp4",
+                                                          "manifest.json"]
+
+
+def test_the_studies_config_refuses_bad_layouts_and_sizes():
+    from osil.config import load_config
+
+    sc = load_config("stacking_studies", "ci")
+    assert sc.stacking_scale == "ci"
+    with pytest.raises(ValueError, match="not a layout"):
+        load_config("stacking_studies", "ci", relabel_layout="abq")
+    with pytest.raises(ValueError, match="more than 6 blocks"):
+        load_config("stacking_studies", "ci", relabel_layout="abcdefg")
+    with pytest.raises((TypeError, ValueError), match="ensemble_sizes"):
+        load_config("stacking_studies", "ci", ensemble_sizes=(1, 0))
+
+
+# ------------------------------------------------------------------------------ shipped policies
+
+@pytest.mark.slow
+def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, tmp_path,
+                                                                  ci_cache):
+    import shutil
+
+    from osil.io import CorruptFileError
+    from osil.stacking import experiment as X
+    from osil.stacking import shipped
+
+    cfg, data, _ = _ci(monkeypatch, ci_cache)
+    cfg = dataclasses.replace(cfg, methods=("bc", "dagger"))
+    res = X.run(cfg, progress=False)
+    monkeypatch.setattr(shipped, "shipped_dir", lambda scale: tmp_path / "shipped" / scale)
+    folder = shipped.ship(cfg, res, "ci", commit="test")
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "README.md", "bc.pt", "card.json", "dagger.pt", "evaluations.csv.gz"]
+    cached = X.load_policy(cfg, "dagger")
+    held = S.load_heldout(cfg, progress=False)
+    from_cache = shipped.main_evaluations(cfg, held)
+    shutil.rmtree(X.run_dir(cfg))  # a fresh clone: nothing cached
+    net = shipped.load_policy(cfg, "dagger")
+    for k, v in cached.state_dict().items():
+        torch.testing.assert_close(net.state_dict()[k], v, rtol=0, atol=0)
+    ev = shipped.main_evaluations(cfg, held)
+    cols = ["method", "task", "episode", "outcome", "success", "steps"]
+    pd.testing.assert_frame_equal(
+        ev[cols].sort_values(cols[:3]).reset_index(drop=True),
+        from_cache[cols].sort_values(cols[:3]).reset_index(drop=True), check_dtype=False)
+    other = dataclasses.replace(cfg, bc_iterations=cfg.bc_iterations + 1)
+    assert shipped.load_policy(other, "dagger", scale="ci", verbose=False) is None
+    assert "bc_iterations" in shipped.why_not_shipped(other, "ci")
+    assert shipped.main_evaluations(other, held, scale="ci") is None
+    raw = bytearray((folder / "dagger.pt").read_bytes())
+    raw[-10] ^= 0xFF
+    (folder / "dagger.pt").write_bytes(bytes(raw))
+    with pytest.raises(CorruptFileError):
+        shipped.load_policy(cfg, "dagger")
