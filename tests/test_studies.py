@@ -134,11 +134,15 @@ def test_watching_an_episode_runs_the_evaluations_episode(real_demos):
     net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
     spec = EV.NetSpec.from_net(net, copies=2, seed=5)
     eps = EV.make_episodes(real_demos, 2, seed=0)
-    rows, _ = EV.run_episodes(spec, eps, batch_envs=2)
+    rows, _ = EV.run_episodes(spec, eps, batch_envs=2, record=True)
     for ep, row in zip(eps, rows):
         w = S.watch_episode(spec, ep)
         for k in ("outcome", "success", "steps", "stages_completed"):
             assert w.row[k] == row[k], k
+        traj = row["trajectory"]  # the same states and actions, step by step
+        np.testing.assert_array_equal(w.actions, traj["actions"])
+        for k, v in traj["observations"].items():
+            np.testing.assert_array_equal(w.observations[k], v, err_msg=k)
         steps, K, H = row["steps"], 2, TINY["heads"]
         t = w.demo_frames.shape[1]
         assert w.attention["temporal/0"].shape == (steps, K, H, t)

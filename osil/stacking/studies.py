@@ -162,10 +162,10 @@ def ensemble_pairs(sweep: pd.DataFrame, reference: int = 1, by: Sequence[str] = 
         if not g.index.equals(ref.index) and not set(g.index) == set(ref.index):
             raise ValueError(f"{k} copies were not run on the same episodes as {reference}")
         g = g.loc[ref.index]
-        for group, idx in ref.groupby(list(by)).groups.items():
+        for group, sub in ref.groupby(list(by)):
             group = group if isinstance(group, tuple) else (group,)
-            d = paired_difference(g.loc[idx, "success"].to_numpy(),
-                                  ref.loc[idx, "success"].to_numpy())
+            d = paired_difference(g.loc[sub.index, "success"].to_numpy(),
+                                  sub["success"].to_numpy())
             rows.append({"copies": int(k), **dict(zip(by, group)), **d.as_dict()})
     return pd.DataFrame(rows).set_index(["copies", *by])
 
@@ -262,6 +262,9 @@ class Watched:
     attention: dict[str, np.ndarray]  # name -> (steps, K, ...) weights at every step
     demo_frames: np.ndarray  # (K, T') demonstration frame of each embedded frame, -1 = padding
     demo_stage_ends: list[int]  # the conditioning demonstration's stage-end frames
+    demo_length: int  # frames of the conditioning demonstration
+    observations: dict[str, np.ndarray]  # name -> (steps + 1, ...) every observation
+    actions: np.ndarray  # (steps, 4) the actions taken
     frames: list[np.ndarray] = field(default_factory=list)  # rendered: before each step + final
 
 
@@ -307,6 +310,7 @@ def watch_episode(spec: EV.NetSpec, episode: Mapping, render: bool = False,
     best, steps, boundaries = task.stages_completed(), 0, []
     maps: dict[str, list[np.ndarray]] = {}
     frames: list[np.ndarray] = []
+    observations, actions = [ts.observation], []
     shoot = _Shooter(env, camera, height, width, label_blocks)
 
     while True:
@@ -316,8 +320,11 @@ def watch_episode(spec: EV.NetSpec, episode: Mapping, render: bool = False,
         for name, w in acting.attention_maps().items():
             if not name.startswith("neighbourhood/"):  # those belong to the embedding
                 maps.setdefault(name, []).append(w.float().cpu().numpy())
-        ts = env.step(np.asarray(a, np.float32))
+        a = np.asarray(a, np.float32)
+        ts = env.step(a)
         steps += 1
+        actions.append(a)
+        observations.append(ts.observation)
         done = task.stages_completed()
         while done > best:
             best += 1
@@ -341,7 +348,10 @@ def watch_episode(spec: EV.NetSpec, episode: Mapping, render: bool = False,
     env.close()
     demo_frames = embedded_frames(net, episode["demo"], spec.copies, demo_seed)
     return Watched(row, {n: np.stack(v) for n, v in maps.items()}, demo_frames,
-                   [int(x) for x in episode["demo"].extras.get("stage_ends", ())], frames)
+                   [int(x) for x in episode["demo"].extras.get("stage_ends", ())],
+                   int(episode["demo"].obs[P.BLOCK_KEY].shape[0]),
+                   {k: np.stack([o[k] for o in observations]) for k in observations[0]},
+                   np.asarray(actions, np.float32).reshape(-1, 4), frames)
 
 
 def label_block_letters(env, img: np.ndarray, camera: str = "front", cam=None) -> np.ndarray:
@@ -612,14 +622,15 @@ def plot_demo_attention(watched: Watched, axes=None, copy: int = 0):
         s, h = divmod(i, H)
         w = watched.attention[names[s]][:, copy, h, : len(real)]  # (steps, T')
         ax.imshow(w.T, aspect="auto", cmap="viridis", interpolation="nearest")
-        ticks = np.linspace(0, len(real) - 1, min(5, len(real))).astype(int)
+        ticks = (np.arange(len(real)) if len(real) <= 12
+                 else np.linspace(0, len(real) - 1, 6).astype(int))
         ax.set_yticks(ticks, [str(real[t]) for t in ticks], fontsize=6)
         ax.set_ylabel(f"LSTM {s} h{h}", fontsize=7)
         _stage_lines(ax, watched.row["stage_ends"])
         _stage_lines(ax, ends, horizontal=True)
     axes[-1].set_xlabel("step of the execution")
-    axes[0].set_title(f"Attention over the downsampled demonstration ({len(real)} of "
-                      f"{int(frames.max()) + 1}+ frames; y: demonstration frame), "
+    axes[0].set_title(f"Attention over the downsampled demonstration ({len(real)} of its "
+                      f"{watched.demo_length} frames; y: demonstration frame), "
                       f"{watched.row['layout']}")
     return axes
 
