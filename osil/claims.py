@@ -32,10 +32,10 @@ from osil.stats import Rate, difference_interval
 EQUIVALENCE_MARGIN = 0.05
 # "Near 100%": at least this rate.
 NEAR_PERFECT = 0.95
-# The relabelling test is read as "equal" only if a task's interval is narrow enough to see a
-# difference of this size (its median width at most twice this): at 30 episodes a task a rate
-# near 90% has an interval ~0.25 wide.
-RELABEL_RESOLUTION = 0.15
+# Relabellings count as equally good when, besides the homogeneity test not rejecting, every
+# task's interval lies within this of the pooled rate (the paper's own 24 rates span 82-95%):
+# with too few episodes per task the verdict is "cannot tell", not "holds".
+RELABEL_MARGIN = 0.10
 # "Tasks with few stages" and "many stages" in the ensemble claim (appendix B.3 contrasts
 # 1-stage tasks with the harder ones).
 FEW_STAGES = (1, 2)
@@ -231,19 +231,24 @@ def claim_ensembles(pairs: pd.DataFrame | None, copies: int = 10) -> tuple[str, 
 
 def claim_relabellings(table: pd.DataFrame | None, simulations: int = 20_000, seed: int = 0
                        ) -> tuple[str, str]:
-    """``table``: one row per relabelled task with ``success`` (rate) and ``episodes``."""
+    """``table``: one row per relabelled task with ``success`` (rate), ``ci_low``, ``ci_high``
+    and ``episodes``. Does not hold if the chi-square homogeneity test rejects at 5%; holds if
+    it does not and every task's interval lies within :data:`RELABEL_MARGIN` of the pooled
+    rate; cannot tell otherwise (too few episodes to show equality)."""
     if table is None or table.empty:
         return UNSURE, "no relabelling evaluation"
     s = (table["success"] * table["episodes"]).round().astype(int)
     h = homogeneity_test(s, table["episodes"].astype(int), simulations, seed)
-    widths = (table["ci_high"] - table["ci_low"]).median()
+    pooled = s.sum() / table["episodes"].sum()
+    reach = float(max((pooled - table["ci_low"]).max(), (table["ci_high"] - pooled).max()))
     text = (f"{len(table)} tasks, {_pct(table['success'].min())}-"
-            f"{_pct(table['success'].max())}%; chi-square {h.statistic:.1f} on {h.dof} dof, "
-            f"p = {h.p_monte_carlo:.3f} (Monte Carlo, {h.simulations} tables); median interval "
-            f"width {_pct(widths)} points")
+            f"{_pct(table['success'].max())}% (pooled {_pct(pooled)}%); chi-square "
+            f"{h.statistic:.1f} on {h.dof} dof, p = {h.p_monte_carlo:.3f} (Monte Carlo, "
+            f"{h.simulations} tables); the task intervals reach {_pct(reach)} points from the "
+            f"pooled rate (equal within {_pct(RELABEL_MARGIN)})")
     if h.p_monte_carlo < 0.05:
         return FAILS, text
-    return (HOLDS if widths <= 2 * RELABEL_RESOLUTION else UNSURE), text
+    return (HOLDS if reach <= RELABEL_MARGIN else UNSURE), text
 
 
 def claim_failures(evals: pd.DataFrame, methods: Sequence[str] = LEARNED) -> tuple[str, str]:
@@ -291,5 +296,5 @@ def check_claims(particle: pd.DataFrame | None = None, evals: pd.DataFrame | Non
     return pd.DataFrame(rows, index=pd.Index([k for k, _, _ in CLAIMS], name="id"))
 
 
-__all__ = ["CLAIMS", "EQUIVALENCE_MARGIN", "NEAR_PERFECT", "above", "check_claims", "combine",
-           "within"]
+__all__ = ["CLAIMS", "EQUIVALENCE_MARGIN", "NEAR_PERFECT", "RELABEL_MARGIN", "above",
+           "check_claims", "combine", "within"]

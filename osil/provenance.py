@@ -95,12 +95,13 @@ NEUTRAL: dict[str, dict[str, str]] = {
                         "osil.stats": "success intervals of tables, never cached",
                         "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG},
     "particle_data": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,
-                      "osil.stacking.methods": _VIA_CONFIG,
+                      "osil.stacking.methods": _VIA_CONFIG, "osil.stacking.layouts": _VIA_CONFIG,
                       **{m: "the training half of osil.particle.experiment" for m in (
                           "osil.particle.models", "osil.train", "osil.data.sampler", "osil.nn",
                           "osil.nn.attention", "osil.stats")}},
     "particle_policy": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,
                         "osil.stacking.methods": _VIA_CONFIG,
+                        "osil.stacking.layouts": _VIA_CONFIG,
                         "osil.data.hdf5": "covered by the data key, part of the policy key"},
 }
 

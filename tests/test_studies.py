@@ -133,11 +133,11 @@ def test_embedded_frames_are_the_frames_the_network_embeds(real_demos):
 def test_watching_an_episode_runs_the_evaluations_episode(real_demos):
     net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
     spec = EV.NetSpec.from_net(net, copies=2, seed=5)
-    eps = EV.make_episodes(real_demos, 2, seed=0)
-    rows, _ = EV.run_episodes(spec, eps, batch_envs=2, record=True)
+    eps = EV.make_episodes(real_demos, 3, seed=0)
+    rows, _ = EV.run_episodes(spec, eps, batch_envs=1, record=True)  # environments reused
     for ep, row in zip(eps, rows):
         w = S.watch_episode(spec, ep)
-        for k in ("outcome", "success", "steps", "stages_completed"):
+        for k in ("outcome", "success", "steps", "stages_completed", "stage_ends"):
             assert w.row[k] == row[k], k
         traj = row["trajectory"]  # the same states and actions, step by step
         np.testing.assert_array_equal(w.actions, traj["actions"])
@@ -224,6 +224,15 @@ def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci
     cols = ["outcome", "success", "steps", "seed"]
     ref = main.set_index(key).loc[two.index, cols]
     pd.testing.assert_frame_equal(two[cols], ref)  # the main rows, taken not rerun
+    # a fresh clone with the shipped main evaluation: its rows, not a rerun
+    X.evaluation_path(cfg, "dagger", S.policy_spec(cfg, "dagger", net),
+                      X.eval_episodes(cfg, data)).unlink()
+    again = S.ensemble_sweep(cfg, data, "dagger", sizes=(1, 2), min_per_cell=3, net=net,
+                             progress=False, main=main)
+    pd.testing.assert_frame_equal(again[cols], sweep[cols])
+    with pytest.raises(ValueError, match="lacks some"):
+        S.ensemble_sweep(cfg, data, "dagger", sizes=(2,), min_per_cell=3, net=net,
+                         progress=False, main=main.iloc[:1])
     table = S.ensemble_table(sweep)
     assert set(table.columns.get_level_values("copies")) == {1, 2}
     pairs = S.ensemble_pairs(sweep, reference=1)
@@ -348,10 +357,17 @@ def test_the_particle_and_relabelling_claims():
     assert C.claim_attention(particle(0.05, 0.95))[0] == C.FAILS
     assert C.claim_attention(particle(0.50, 0.45))[0] == C.UNSURE
     assert C.claim_final_state_particle(particle(1, 1))[0] == C.HOLDS
-    equal = pd.DataFrame({"success": [0.9] * 24, "episodes": [100] * 24,
-                          "ci_low": [0.83] * 24, "ci_high": [0.95] * 24})
-    assert C.claim_relabellings(equal, simulations=2000)[0] == C.HOLDS
-    unequal = equal.assign(success=[0.5] * 12 + [0.95] * 12)
+    from osil.stats import wilson_interval
+
+    def relabelled(rates, n):
+        lo, hi = zip(*(wilson_interval(round(r * n), n) for r in rates))
+        return pd.DataFrame({"success": rates, "episodes": [n] * len(rates), "ci_low": lo,
+                             "ci_high": hi})
+
+    assert C.claim_relabellings(relabelled([0.9] * 24, 100), simulations=2000)[0] == C.HOLDS
+    # no difference detected, but 30 episodes a task cannot show equality within 10 points
+    assert C.claim_relabellings(relabelled([0.9] * 24, 30), simulations=2000)[0] == C.UNSURE
+    unequal = relabelled([0.5] * 12 + [0.95] * 12, 100)
     assert C.claim_relabellings(unequal, simulations=2000)[0] == C.FAILS
     table = C.check_claims()  # nothing given: every claim cannot tell
     assert list(table.index) == [k for k, _, _ in C.CLAIMS]
@@ -438,12 +454,13 @@ def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, t
     cfg = dataclasses.replace(cfg, methods=("bc", "dagger"))
     res = X.run(cfg, progress=False)
     monkeypatch.setattr(shipped, "shipped_dir", lambda scale: tmp_path / "shipped" / scale)
+    held = S.load_heldout(cfg, progress=False)
+    from_cache = shipped.main_evaluations(cfg, held)  # nothing shipped yet: the cache's
+    assert from_cache is not None and set(from_cache["method"]) == {"bc", "dagger", "demo"}
     folder = shipped.ship(cfg, res, "ci", commit="test")
     assert sorted(p.name for p in folder.iterdir()) == [
         "README.md", "bc.pt", "card.json", "dagger.pt", "evaluations.csv.gz"]
     cached = X.load_policy(cfg, "dagger")
-    held = S.load_heldout(cfg, progress=False)
-    from_cache = shipped.main_evaluations(cfg, held)
     shutil.rmtree(X.run_dir(cfg))  # a fresh clone: nothing cached
     net = shipped.load_policy(cfg, "dagger")
     for k, v in cached.state_dict().items():

@@ -13,8 +13,10 @@ Figures 4 and 8-11): what notebook 04 draws.
   demonstration of that relabelling; :func:`osil.significance.homogeneity_test` asks whether
   the 24 rates are equal.
 * **One episode watched** (Figures 4, 8-11): :func:`watch_episode` runs one episode of the
-  main evaluation exactly as :func:`osil.stacking.evaluation.run_lockstep` does (same outcome,
-  steps and stage boundaries; tested), keeping the attention weights of every step, the
+  main evaluation exactly as :func:`osil.stacking.evaluation.run_lockstep` does (the same
+  states, actions, outcome and stage boundaries as a recorded run; tested; the main
+  evaluation's rows, not recorded, carry no stage boundaries), keeping the attention weights of
+  every step, the
   demonstration frames each ensemble copy embedded, and, with ``render=True``, a frame per
   step; :func:`replay_demonstration` re-runs the collection of a stored demonstration to
   render it (checked against the stored one).
@@ -95,9 +97,9 @@ def policy_spec(cfg: StackingConfig, method: str, net: N.StackingPolicyNet,
 
 def ensemble_episodes(cfg: StackingConfig, data: X.StackingData, min_per_cell: int
                       ) -> dict[str, int]:
-    """Episodes per task for the sweep: at least ``min_per_cell`` per number of stages
-    (training and test tasks pooled, as Table 5 pools them), spread over its tasks, never more
-    per task than the main evaluation's, so they are its first episodes."""
+    """Episodes per task for the sweep: ``min_per_cell`` per number of stages (training and
+    test tasks pooled, as Table 5 pools them) spread over its tasks, but never more per task
+    than the main evaluation's (so they are its first episodes; a cell can then get fewer)."""
     full = X.eval_episodes(cfg, data)
     sweep = EV.episodes_per_cell(sorted(data.heldout), 1, min_per_cell)  # cells: stages only
     return {t: min(n, full[t]) for t, n in sweep.items()}
@@ -110,12 +112,14 @@ def _first_episodes(rows: pd.DataFrame, episodes: Mapping[str, int]) -> pd.DataF
 
 def ensemble_sweep(cfg: StackingConfig, data: X.StackingData, method: str = "dagger",
                    sizes: Sequence[int] = ENSEMBLE_SIZES, min_per_cell: int = 30,
-                   net: N.StackingPolicyNet | None = None, progress: bool = True
-                   ) -> pd.DataFrame:
+                   net: N.StackingPolicyNet | None = None, progress: bool = True,
+                   main: pd.DataFrame | None = None) -> pd.DataFrame:
     """``method``'s policy with each ensemble size in ``sizes`` on the same episodes
     (:func:`ensemble_episodes`); one row per (size, episode), column ``copies``. A size's
     evaluation is cached; the main evaluation's size reuses that evaluation's rows when they
-    are cached (every episode depends on its own seed alone, so the rows are the same)."""
+    are cached, or ``main`` (the main evaluation of this run, e.g. the shipped one, whose rows
+    of ``method`` are taken; every episode depends on its own seed alone, so the rows are the
+    same)."""
     if not sizes or min(sizes) < 1:
         raise ValueError(f"ensemble sizes must be >= 1, got {list(sizes)}")
     net = net if net is not None else X.load_policy(cfg, method)
@@ -124,9 +128,15 @@ def ensemble_sweep(cfg: StackingConfig, data: X.StackingData, method: str = "dag
     out = []
     for k in sizes:
         spec = EV.NetSpec.from_net(net, int(k), seed)
-        main = X.evaluation_path(cfg, method, spec, X.eval_episodes(cfg, data))
-        if main.exists():
-            rows = _first_episodes(load_pickle(main), episodes)
+        full = X.evaluation_path(cfg, method, spec, X.eval_episodes(cfg, data))
+        if full.exists():
+            rows = _first_episodes(load_pickle(full), episodes)
+        elif main is not None and int(k) == cfg.ensemble and (main["method"] == method).any():
+            rows = _first_episodes(main[main["method"] == method], episodes)
+            if len(rows) != sum(episodes.values()):
+                raise ValueError(f"the main evaluation given lacks some of the sweep's "
+                                 f"{sum(episodes.values())} episodes of {method!r}: pass the "
+                                 "whole main evaluation of this run")
         else:
             rows = X._cached(X.evaluation_path(cfg, method, spec, episodes),
                              lambda parts, spec=spec: EV.evaluate(
@@ -239,7 +249,7 @@ def evaluate_relabellings(cfg: StackingConfig, demos: Mapping[str, Sequence[Stor
            "demo_steps": {t: [int(d.actions.shape[0]) for d in ds]
                           for t, ds in sorted(demos.items())}}
     path = X.run_dir(cfg) / f"relabel_{method}_{config_hash(key)}.pkl"
-    split_of = {t: "train" for t in demos}
+    split_of = {t: "relabelled" for t in demos}
     return X._cached(path, lambda parts: EV.evaluate(
         spec, demos, int(episodes_per_task), seed_for(cfg.seed, "relabel evaluation"),
         split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs, progress=progress,
@@ -270,8 +280,9 @@ class Watched:
 
 def embedded_frames(net: N.StackingPolicyNet, demo: StoredDemo, copies: int, seed: int
                     ) -> np.ndarray:
-    """``(copies, T')`` the demonstration frame behind each frame the network embeds for
-    ``demo`` when :func:`osil.stacking.policy.embed_each` draws with ``seed`` (-1: padding).
+    """``(K, T')`` the demonstration frame behind each frame the network embeds for ``demo``
+    when :func:`osil.stacking.policy.embed_each` draws with ``seed`` (-1: padding); K =
+    ``copies`` for the full demonstration, 1 for the snapshot and the final state.
 
     The frame selection depends on the demonstration's length and stage ends and on the
     generator only, so selecting from a demonstration whose every frame holds its own index
@@ -447,8 +458,13 @@ def replay_demonstration(cfg: StackingConfig, split: str, task: str, index: int,
     scripted = ScriptedPolicy.for_env(env, noise_std=shard["noise_std"], rng=rng)
     frames: list[np.ndarray] = []
     shoot = _Shooter(env, camera, height, width, label_blocks)
-    successes = 0
+    successes = attempts = 0
     while True:
+        if attempts >= shard["max_attempts"]:
+            raise RuntimeError(f"the replay of {task!r} demonstration {index} found no success "
+                               f"in {attempts} attempts: the world or the demonstrator changed "
+                               "since the data were collected; recollect them (notebook 01)")
+        attempts += 1
         target = successes == index - start
         labelled = _Labelling(scripted)
 
