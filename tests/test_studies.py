@@ -247,6 +247,12 @@ def test_relabelled_demonstrations_show_their_own_layout_and_are_evaluated(monke
     from osil.stacking.layouts import Layout
 
     cfg, data, net = _ci(monkeypatch, ci_cache)
+    where = S.relabelling_split(cfg, "ab c")
+    assert len(where) == 6 and set(where.values()) <= {"train", "test", "unseen"}
+    for task, split in data.split_of.items():  # every task of the data is placed
+        lay = task.replace("_", " ")
+        if lay in where:
+            assert where[lay] == split
     demos = S.relabelled_demos(cfg, "ab c", demos_per_task=1, progress=False)
     assert sorted(demos) == sorted(str(x).replace(" ", "_") for x in
                                    Layout.parse("ab c").permutations())

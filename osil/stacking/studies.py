@@ -187,6 +187,13 @@ def relabellings(layout: str = RELABEL_LAYOUT) -> list[Layout]:
     return Layout.parse(layout).permutations()
 
 
+def relabelling_split(cfg: StackingConfig, layout: str = RELABEL_LAYOUT) -> dict[str, str]:
+    """Where each relabelling of ``layout`` is among ``cfg``'s tasks: ``"train"``, ``"test"``
+    or ``"unseen"`` (Table 6 wants ``layout`` trained and every other relabelling unseen)."""
+    split_of = X._split_of(cfg)
+    return {str(lay): split_of.get(task_name(lay), "unseen") for lay in relabellings(layout)}
+
+
 def relabelled_demos_path(cfg: StackingConfig, layout: str, demos_per_task: int):
     dcfg = load_config("stacking_data", cfg.data_scale)
     key = {"data": data_key(dcfg), "relabellings_of": str(Layout.parse(layout)),
