@@ -235,6 +235,13 @@ def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci
                          progress=False, main=main.iloc[:1])
     table = S.ensemble_table(sweep)
     assert set(table.columns.get_level_values("copies")) == {1, 2}
+    from osil.config import load_config
+
+    sc = load_config("stacking_studies", "ci", ensemble_sizes=(1, 2),
+                     ensemble_min_episodes_per_cell=3)
+    w = S.workload(cfg, sc, data)  # counts what the sweep ran: one new size (2 is the main's)
+    assert w.loc[("ensemble sweep", "sizes [1]", "episodes"), "count"] == len(one)
+    assert w.loc[("ensemble sweep", "sizes [1]", "episodes"), "max_steps"] >= one["steps"].sum()
     pairs = S.ensemble_pairs(sweep, reference=1)
     assert pairs["pairs"].sum() == len(one)
     with pytest.raises(ValueError, match="include it"):

@@ -93,6 +93,31 @@ def policy_spec(cfg: StackingConfig, method: str, net: N.StackingPolicyNet,
                                                                       "ensemble"))
 
 
+def workload(cfg: StackingConfig, sc, data: X.StackingData) -> pd.DataFrame:
+    """What notebook 04 runs for the studies config ``sc`` (``StackingStudiesConfig``) when
+    nothing of it is cached: episodes per phase with their step bound (time limits), and the
+    demonstrations it collects. The main evaluation's ensemble size is read, not run."""
+    from osil.stacking.task import STEPS_PER_STAGE
+
+    steps = {t: STEPS_PER_STAGE * layout_of(t).num_stages for t in data.heldout}
+    per = ensemble_episodes(cfg, data, sc.ensemble_min_episodes_per_cell)
+    sweep_eps = sum(per.values())
+    sweep_steps = sum(n * steps[t] for t, n in per.items())
+    sizes = [k for k in sc.ensemble_sizes if k != cfg.ensemble]
+    lays = relabellings(sc.relabel_layout)
+    rl = STEPS_PER_STAGE * Layout.parse(sc.relabel_layout).num_stages
+    rows = [
+        {"phase": "ensemble sweep", "item": f"sizes {sizes}", "unit": "episodes",
+         "count": sweep_eps * len(sizes), "max_steps": sweep_steps * len(sizes)},
+        {"phase": "relabellings", "item": f"{len(lays)} tasks", "unit": "demonstrations",
+         "count": len(lays) * sc.relabel_demos_per_task, "max_steps": None},
+        {"phase": "relabellings", "item": f"{len(lays)} tasks", "unit": "episodes",
+         "count": len(lays) * sc.relabel_episodes_per_task,
+         "max_steps": len(lays) * sc.relabel_episodes_per_task * rl},
+    ]
+    return pd.DataFrame(rows).set_index(["phase", "item", "unit"])
+
+
 # ------------------------------------------------------------------------------ ensembles
 
 def ensemble_episodes(cfg: StackingConfig, data: X.StackingData, min_per_cell: int
