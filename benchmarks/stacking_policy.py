@@ -20,7 +20,7 @@ Prints, measured in this run:
 * evaluation episodes/s end to end (untrained discrete-head policy: episodes run to the time
   limit) with 1 and 2 worker processes: the first call (2 workers: includes starting the pool)
   and a second one
-  (the pool of ``osil.stacking.dataset.worker_pool`` already running, as for every evaluation
+  (the pool of ``osil.executor.worker_pool`` already running, as for every evaluation
   after the first in a notebook).
 
 On a shared CPU the numbers move with the other jobs' load: compare ratios within one run.

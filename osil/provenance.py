@@ -87,11 +87,15 @@ _ALWAYS = {
 _DATA_KEYED = {m: "covered by the data key, part of every policy key" for m in (
     "osil.stacking.dataset", "osil.data.collect", "osil.data.hdf5")}
 _VIA_CONFIG = "reached only through osil.config's validation of field values"
+# where jobs run, never what they compute: every job is a pure function of its arguments (tested:
+# the same results on the local pool and on Ray, with 1 and 2 workers)
+_EXECUTOR = {"osil.executor": "where jobs run (local pool or Ray), never what they compute"}
 NEUTRAL: dict[str, dict[str, str]] = {
-    "stacking_data": {**_ALWAYS, "osil.stats": "success intervals of tables, never cached",
+    "stacking_data": {**_ALWAYS, **_EXECUTOR,
+                      "osil.stats": "success intervals of tables, never cached",
                       "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG,
                       "osil.nn.attention": _VIA_CONFIG, "osil.stacking.methods": _VIA_CONFIG},
-    "stacking_policy": {**_ALWAYS, **_DATA_KEYED,
+    "stacking_policy": {**_ALWAYS, **_DATA_KEYED, **_EXECUTOR,
                         "osil.stats": "success intervals of tables, never cached",
                         "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG},
     "particle_data": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,

@@ -251,7 +251,7 @@ def test_collection_with_a_process_pool(tmp_path):
     serial = C.collect_sharded(tmp_path / "s.h5", shards, _worker, family="toy", env_kwargs={},
                                progress=False)
     pooled = C.collect_sharded(tmp_path / "p.h5", shards, _worker, family="toy", env_kwargs={},
-                               workers=2, progress=False, mp_context="fork")
+                               workers=2, progress=False)
     a, b = DemoFile(serial).load_all(), DemoFile(pooled).load_all()
     for task in a:
         for x, y in zip(a[task], b[task]):

@@ -1,7 +1,8 @@
 """Resumable, parallel collection of demonstrations into one file of the project's layout.
 
 A collection is a list of *shards*: small, picklable job descriptions (say, one task and a range
-of seeds). A process pool runs ``worker(shard) -> {task: [Demo, ...]}``; each finished shard is
+of seeds). The executor (:mod:`osil.executor`: a local process pool, or Ray) runs
+``worker(shard) -> {task: [Demo, ...]}``; each finished shard is
 written atomically to ``<out>.shards/shard_<i>.h5``. When all shards exist they are merged, in
 shard order, into ``<out>`` (atomically) and the shard folder is removed. A killed collection
 therefore resumes on rerun: finished shards are kept, unfinished ones are redone from their own
@@ -13,8 +14,9 @@ file itself stays, so that every waiter locks the same file). A second process c
 file waits for the first (saying so on stderr) and then loads the finished file instead of
 collecting it again. Holding the lock, a run first deletes what a killed run left: temporary files
 (``.<out name>.*.tmp`` and ``.shard_*.tmp``: no live writer can own them, since writers hold the
-lock) and stray shards (any shard when ``<out>`` is complete, or one beyond the shard list). Pool
-workers are killed with their parent (Linux), so a killed collector leaves no worker writing.
+lock) and stray shards (any shard when ``<out>`` is complete, or one beyond the shard list).
+Local pool workers are killed with their parent (Linux), and Ray stops a dead driver's tasks, so
+a killed collector leaves no worker writing.
 
 An existing ``<out>`` is validated, not trusted: its schema, family and stored ``config_hash``
 must match what is asked for, else :class:`SchemaError` says how to fix it. Shards kept from a
@@ -25,10 +27,7 @@ one is redone).
 from __future__ import annotations
 
 import glob
-import multiprocessing as mp
-import os
 import shutil
-import signal
 import sys
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
@@ -37,6 +36,7 @@ from typing import Any
 from filelock import FileLock, Timeout
 
 from osil.data.hdf5 import Demo, DemoFile, SchemaError, write_demos
+from osil.executor import run_jobs
 
 
 def _shard_path(shard_dir: Path, i: int) -> Path:
@@ -47,21 +47,6 @@ def lock_path(out_path: str | Path) -> Path:
     """The lock file guarding the collection of ``out_path``."""
     out_path = Path(out_path)
     return out_path.with_name(f".{out_path.name}.lock")
-
-
-def _die_with_parent(parent: int) -> None:
-    """Pool initializer: a worker is killed when the collecting process dies (even by SIGKILL),
-    so it cannot finish a shard after the lock is released and race the next run."""
-    if sys.platform.startswith("linux"):
-        try:
-            import ctypes
-
-            pr_set_pdeathsig = 1
-            ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGKILL)
-        except (OSError, AttributeError):  # no prctl: workers just outlive a killed parent
-            pass
-    if os.getppid() != parent:  # the parent died before prctl took effect
-        os._exit(1)
 
 
 def _run_shard(args):
@@ -102,11 +87,12 @@ def collect_sharded(
     task_attrs: Mapping[str, Mapping[str, Any]] | None = None,
     workers: int = 1,
     progress: bool = True,
-    mp_context: str = "spawn",
 ) -> Path:
     """Collect ``shards`` with ``worker`` into ``out_path``; resume if interrupted.
 
-    ``worker`` must be a module-level function (it is pickled to the pool's processes).
+    ``worker`` must be a module-level function: shards run as jobs of
+    :func:`osil.executor.run_jobs` (the local pool or Ray; on a cluster ``out_path`` must be on
+    storage every worker can write).
     Returns ``out_path``. If ``out_path`` already exists it is validated (schema, family,
     ``config_hash``) and returned as is. Concurrent calls for one ``out_path`` (threads or
     processes) run one after the other: the later ones find the finished file.
@@ -127,13 +113,13 @@ def collect_sharded(
     try:
         return _collect_locked(out_path, shards, worker, family=family, env_kwargs=env_kwargs,
                                config=config, config_hash=config_hash, task_attrs=task_attrs,
-                               workers=workers, progress=progress, mp_context=mp_context)
+                               workers=workers, progress=progress)
     finally:
         lock.release()
 
 
 def _collect_locked(out_path: Path, shards, worker, *, family, env_kwargs, config, config_hash,
-                    task_attrs, workers, progress, mp_context) -> Path:
+                    task_attrs, workers, progress) -> Path:
     shard_dir = out_path.with_name(out_path.name + ".shards")
     # what a killed run left (the lock is ours, so no live writer owns any of it)
     _unlink(out_path.parent.glob(f".{glob.escape(out_path.name)}.*.tmp"))
@@ -165,18 +151,8 @@ def _collect_locked(out_path: Path, shards, worker, *, family, env_kwargs, confi
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(shards), initial=len(shards) - len(todo), desc="collect shards")
-    if workers <= 1 or len(todo) <= 1:
-        for job in todo:
-            _run_shard(job)
-            if bar:
-                bar.update(1)
-    else:
-        ctx = mp.get_context(mp_context)
-        with ctx.Pool(processes=min(workers, len(todo)), initializer=_die_with_parent,
-                      initargs=(os.getpid(),)) as pool:
-            for _ in pool.imap_unordered(_run_shard, todo):
-                if bar:
-                    bar.update(1)
+    run_jobs(_run_shard, todo, max(1, workers), progress=False,
+             on_done=(lambda _: bar.update(1)) if bar else None)
     if bar:
         bar.close()
 

@@ -30,8 +30,6 @@ stored; their count is kept per demonstration (``attempts``).
 
 from __future__ import annotations
 
-import atexit
-import multiprocessing as mp
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -41,6 +39,7 @@ import pandas as pd
 from osil.config import StackingDataConfig, config_dict, config_hash, seed_for
 from osil.data.collect import collect_sharded
 from osil.data.hdf5 import Demo, DemoFile
+from osil.executor import run_jobs
 from osil.io import cache_dir
 from osil.provenance import code_version
 from osil.stacking.layouts import Layout, train_test_split
@@ -251,53 +250,6 @@ def _demonstrator_job(job: dict) -> list[dict]:
                      "success": bool(ep["success"]), "steps": ep["num_steps"],
                      "stages_completed": ep["stages_completed"]})
     return rows
-
-
-_POOLS: dict[int, object] = {}  # workers -> multiprocessing Pool, reused by run_jobs
-
-
-def worker_pool(workers: int):
-    """This process's spawn pool of ``workers`` processes, started on first use and reused by
-    every later :func:`run_jobs` call (a spawn start imports torch and MuJoCo, ~1.5-2 s per
-    worker, which every evaluation, stage-wise curve point and DAgger rollout batch paid again
-    before). Idle workers keep their memory (~0.5 GB each) until :func:`close_worker_pools` or
-    the end of the process. Jobs must not rely on a fresh process: every job function here sets
-    its torch threads and seeds from the job."""
-    pool = _POOLS.get(workers)
-    if pool is None:
-        pool = _POOLS[workers] = mp.get_context("spawn").Pool(workers)
-    return pool
-
-
-def close_worker_pools() -> None:
-    """Stop the pools :func:`worker_pool` started (registered to run at exit)."""
-    while _POOLS:
-        _, pool = _POOLS.popitem()
-        pool.terminate()
-        pool.join()
-
-
-atexit.register(close_worker_pools)
-
-
-def run_jobs(fn, jobs: list[dict], workers: int, progress: bool = True) -> list:
-    """``[fn(job) for job in jobs]`` over this process's pool of ``workers`` spawned processes
-    (:func:`worker_pool`), in order. An exception or interrupt while waiting stops that pool (its
-    workers could still be busy with this call's jobs); the next call starts a fresh one."""
-    from tqdm.auto import tqdm
-
-    if workers <= 1 or len(jobs) <= 1:
-        return [fn(j) for j in tqdm(jobs, disable=not progress, leave=False)]
-    pool = worker_pool(workers)
-    try:
-        return list(tqdm(pool.imap(fn, jobs), total=len(jobs), disable=not progress,
-                         leave=False))
-    except BaseException:
-        if _POOLS.get(workers) is pool:
-            del _POOLS[workers]
-        pool.terminate()
-        pool.join()
-        raise
 
 
 def evaluate_demonstrator(

@@ -13,9 +13,10 @@
   for the actions of all of them in ONE call (for a learned policy one network forward); a
   finished environment is refilled with the next episode. Environments are reused per layout
   (reseeded, so an episode is the same as in a fresh environment).
-* Workers: the episode list is dealt round-robin into one chunk per worker, run by a spawn pool
-  (:func:`osil.stacking.dataset.run_jobs`); policies travel as picklable specs
-  (:class:`NetSpec`, :class:`ScriptedSpec`, :class:`ZeroSpec`).
+* Workers: the episode list is dealt round-robin into one chunk per worker, run by the
+  executor (:func:`osil.executor.run_jobs`: a local spawn pool, or Ray); policies travel as
+  picklable specs (:class:`NetSpec`, :class:`ScriptedSpec`, :class:`ZeroSpec`), once per call
+  (Ray's object store) beside the chunks.
 * Every episode's outcome class is kept (``osil.stacking.outcomes.Outcome`` values: success,
   recoverable failure (timed out), manipulation failure, wrong move); :func:`success_table`
   groups by split and number of stages with episode counts and 95% Wilson intervals.
@@ -40,7 +41,8 @@ import torch
 
 from osil.data.hdf5 import Demo as StoredDemo
 from osil.nn import set_torch_threads
-from osil.stacking.dataset import layout_of, run_jobs, seed_for
+from osil.executor import run_jobs
+from osil.stacking.dataset import layout_of, seed_for
 from osil.stacking.layouts import Layout
 from osil.stacking.outcomes import Outcome
 from osil.stats import Rate
@@ -293,12 +295,12 @@ def run_lockstep(
     return rows, stats  # type: ignore[return-value]
 
 
-def _run_job(job: dict) -> tuple[list[dict], dict]:
-    """Worker: one chunk of episodes with one actor."""
+def _run_job(job: dict, shared: dict) -> tuple[list[dict], dict]:
+    """Worker: one chunk of episodes with the call's actor (``shared``: spec and labeller)."""
     set_torch_threads(job.get("threads", 1))
-    actor = job["spec"].actor(job["episodes"])
+    actor = shared["spec"].actor(job["episodes"])
     return run_lockstep(actor, job["episodes"], job["batch_envs"], job.get("record", False),
-                        job.get("labeller"), job.get("expert_beta", 0.0))
+                        shared.get("labeller"), job.get("expert_beta", 0.0))
 
 
 def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: int = 16,
@@ -313,16 +315,16 @@ def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: in
     # Round-robin chunks: every worker gets the same mix of short and long tasks (the list is
     # sorted by task, so contiguous chunks left one worker with all the long episodes).
     order = [list(range(i, n, chunks)) for i in range(chunks)]
-    jobs = [{"spec": spec, "episodes": [episodes[i] for i in idx], "batch_envs": batch_envs,
-             "record": record, "threads": threads, "labeller": labeller,
-             "expert_beta": expert_beta}
+    jobs = [{"episodes": [episodes[i] for i in idx], "batch_envs": batch_envs,
+             "record": record, "threads": threads, "expert_beta": expert_beta}
             for idx in order if idx]
+    shared = {"spec": spec, "labeller": labeller}
     if workers <= 1:
         torch_threads = torch.get_num_threads()
-        results = [_run_job(j) for j in jobs]
+        results = [_run_job(j, shared) for j in jobs]
         torch.set_num_threads(torch_threads)
     else:
-        results = run_jobs(_run_job, jobs, workers, progress)
+        results = run_jobs(_run_job, jobs, workers, progress, shared=shared)
     rows = [None] * n
     for idx, (chunk, _) in zip(order, results):
         for i, r in zip(idx, chunk):

@@ -1,0 +1,283 @@
+"""The executor (osil.executor): the reused local pool, Ray, and scripts without a guard.
+
+Every parallel phase must give the same results on either backend and for any number of
+workers; the Ray tests start a local Ray with 2 CPUs once for the module."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from osil import executor as E
+from osil.config import load_config
+from osil.data.hdf5 import DemoFile
+from osil.stacking import dataset as D
+from osil.stacking import evaluation as EV
+
+ROOT = Path(__file__).resolve().parents[1]
+HERE = Path(__file__).resolve().parent
+
+
+def _pid_and_square(job: dict) -> tuple[int, int]:
+    if job.get("fail"):
+        raise ValueError(f"job {job['x']} asked to fail")
+    return os.getpid(), job["x"] ** 2
+
+
+def _scaled(job: dict, shared: dict) -> int:
+    return job["x"] * shared["factor"]
+
+
+# ------------------------------------------------------------------------------ local pool
+
+def test_run_jobs_reuses_its_workers_and_keeps_job_order():
+    E.close_worker_pools()
+    jobs = [{"x": x} for x in range(6)]
+    first = E.run_jobs(_pid_and_square, jobs, workers=2, progress=False)
+    second = E.run_jobs(_pid_and_square, jobs, workers=2, progress=False)
+    assert [s for _, s in first] == [s for _, s in second] == [x * x for x in range(6)]
+    pool = set(p.pid for p in E._POOLS[(2, False)]._pool)
+    pids1, pids2 = {p for p, _ in first}, {p for p, _ in second}
+    assert os.getpid() not in pids1 and pids1 <= pool and pids2 <= pool  # the same processes
+    E.close_worker_pools()
+    assert not E._POOLS
+
+
+def test_a_failing_job_stops_the_pool_and_the_next_call_starts_a_fresh_one():
+    E.close_worker_pools()
+    E.run_jobs(_pid_and_square, [{"x": 1}, {"x": 2}], workers=2, progress=False)
+    old = E._POOLS[(2, False)]
+    with pytest.raises(ValueError, match="job 3 asked to fail"):
+        E.run_jobs(_pid_and_square, [{"x": 2}, {"x": 3, "fail": True}], workers=2,
+                   progress=False)
+    assert (2, False) not in E._POOLS  # dropped: it could still be running this call's jobs
+    out = E.run_jobs(_pid_and_square, [{"x": 4}, {"x": 5}], workers=2, progress=False)
+    assert [s for _, s in out] == [16, 25] and E._POOLS[(2, False)] is not old
+    E.close_worker_pools()
+
+
+def test_shared_inputs_reach_every_job_and_on_done_sees_each_result():
+    seen = []
+    out = E.run_jobs(_scaled, [{"x": x} for x in range(5)], 2, progress=False,
+                     shared={"factor": 3}, on_done=seen.append)
+    assert out == seen == [0, 3, 6, 9, 12]
+    assert E.run_jobs(_scaled, [{"x": 2}], 1, progress=False, shared={"factor": 5}) == [10]
+
+
+def test_bad_backend_and_workers_are_refused(monkeypatch):
+    monkeypatch.setenv(E.ENV_BACKEND, "dask")
+    with pytest.raises(ValueError, match="OSIL_EXECUTOR='dask' is not a backend"):
+        E.run_jobs(_pid_and_square, [{"x": 1}], 1)
+    monkeypatch.delenv(E.ENV_BACKEND)
+    with pytest.raises(ValueError, match="unknown executor backend"):
+        E.configure("spark")
+    with pytest.raises(ValueError, match="workers must be a positive integer"):
+        E.run_jobs(_pid_and_square, [{"x": 1}], 0)
+
+
+# ------------------------------------------------------------------------------ scripts
+
+def _run_script(tmp_path: Path, body: str, timeout: float = 120) -> subprocess.CompletedProcess:
+    script = tmp_path / "script.py"
+    script.write_text(textwrap.dedent(body))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(HERE)])}
+    return subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                          timeout=timeout, env=env, cwd=tmp_path)
+
+
+def test_a_script_without_a_guard_runs_osil_jobs_on_the_pool(tmp_path):
+    """The spawn start would import the script in every worker, which would start the pool
+    again there: without the fix this hangs, printing 'bootstrapping phase' errors."""
+    done = _run_script(tmp_path, """
+        import math
+        from osil.executor import run_jobs
+        print("result", run_jobs(math.factorial, [3, 4, 5], 2, progress=False))
+        print("result", run_jobs(math.factorial, [6, 7], 2, progress=False))
+    """, timeout=90)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.count("result") == 2  # the script ran once, not again in the workers
+    assert "[6, 24, 120]" in done.stdout and "[720, 5040]" in done.stdout
+    assert "bootstrapping" not in done.stderr
+
+
+def test_a_script_job_function_without_a_guard_is_refused_at_once(tmp_path):
+    done = _run_script(tmp_path, """
+        from osil.executor import run_jobs
+
+        def double(x):
+            return 2 * x
+
+        print(run_jobs(double, [1, 2, 3], 2, progress=False))
+    """, timeout=60)
+    assert done.returncode != 0
+    assert "ScriptGuardError" in done.stderr and 'if __name__ == "__main__":' in done.stderr
+
+
+def test_a_guarded_script_with_its_own_job_function_runs(tmp_path):
+    done = _run_script(tmp_path, """
+        from osil.executor import run_jobs
+
+        def double(x):
+            return 2 * x
+
+        if __name__ == "__main__":
+            print("result", run_jobs(double, [1, 2, 3], 2, progress=False))
+    """, timeout=90)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "result [2, 4, 6]" in done.stdout
+
+
+# ------------------------------------------------------------------------------ Ray
+
+@pytest.fixture(scope="module")
+def ray_local():
+    pytest.importorskip("ray")
+    old = os.environ.get("PYTHONPATH")
+    # the workers import this test module (the job functions below) and osil from this checkout
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(HERE), old) if p)
+    E.ray_shutdown()
+    E.ray_init(workers=2)
+    yield
+    E.ray_shutdown()
+    if old is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = old
+
+
+def _trained_spec():
+    """A briefly trained policy whose episodes end in different ways (as in test_provenance)."""
+    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.network import StackingNetConfig
+    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.task import load
+    from osil.train import Trainer
+
+    def demos_of(layout, n):
+        out = []
+        for seed in range(n):
+            env = load(layout, seed=seed)
+            rng = np.random.default_rng(seed)
+            ep = run_episode(env, ScriptedPolicy.for_env(env, noise_std=0.0, rng=rng), rng)
+            out.append(D.episode_to_demo(ep, (21, 21, 21, 2), {"seed": seed},
+                                         clean=ep["actions"]))
+        return out
+
+    demos = {"ab_c": demos_of("ab c", 2), "a_bc": demos_of("a bc", 2), "abc": demos_of("abc", 2)}
+    net = build_net(StackingNetConfig(D=32, heads=2, nbr_heads=2, hidden=(128, 128),
+                                      dropout_p=0.8), demos, seed=0, batch_tasks=2,
+                    pairs_per_demo=4)
+    trainer = Trainer(net, make_batch_fn(PairSampler(demos, 2, 4)), loss_fn, seed=0,
+                      device="cpu")
+    trainer.fit(60, progress=False)
+    return EV.NetSpec.from_net(trainer.model, copies=4, seed=11), demos
+
+
+class DyingSpec:
+    """A policy spec whose first actor kills its worker process (a lost machine, an OOM kill),
+    once: ``marker`` records that it happened."""
+
+    def __init__(self, spec, marker: str):
+        self.spec, self.marker = spec, marker
+
+    def actor(self, episodes):
+        if not os.path.exists(self.marker):
+            Path(self.marker).write_text(str(os.getpid()))
+            os._exit(1)
+        return self.spec.actor(episodes)
+
+
+def _compare(runs: dict, key_ref) -> None:
+    ref = runs[key_ref]
+    for key, rows in runs.items():
+        assert [r["outcome"] for r in rows] == [r["outcome"] for r in ref], key
+        assert [r["steps"] for r in rows] == [r["steps"] for r in ref], key
+        if "trajectory" in ref[0]:
+            for r, q in zip(rows, ref):
+                np.testing.assert_array_equal(r["trajectory"]["actions"],
+                                              q["trajectory"]["actions"], err_msg=str(key))
+
+
+@pytest.mark.slow
+def test_evaluation_and_dagger_rollouts_are_the_same_on_ray_and_the_local_pool(
+        ray_local, tmp_path):
+    """An evaluation whose episodes end in different ways, and DAgger rollouts (recorded
+    trajectories, expert mixing), with 1 and 2 workers on each backend; then the same with a
+    Ray worker killed mid-job (the task is retried; nothing is lost or duplicated)."""
+    learned, demos = _trained_spec()
+    eps = EV.make_episodes(demos, 3, seed=3)
+    # an evaluation (the noisy demonstrator: timeouts and manipulation failures), then DAgger
+    # rollouts of the learned policy (expert mixing: successes too)
+    for spec, record in ((EV.ScriptedSpec(1.0), False), (learned, True)):
+        beta = 0.5 if record else 0.0
+        runs = {}
+        for backend in ("local", "ray"):
+            E.configure(backend)
+            for workers in (1, 2):
+                rows, _ = EV.run_episodes(spec, eps, workers=workers, batch_envs=4,
+                                          record=record, expert_beta=beta)
+                runs[(backend, workers)] = rows
+        E.configure("ray")
+        marker = tmp_path / f"killed_{record}"
+        try:
+            rows, _ = EV.run_episodes(DyingSpec(spec, str(marker)), eps, workers=2,
+                                      batch_envs=4, record=record, expert_beta=beta)
+        finally:
+            E.configure(None)
+        assert marker.exists()  # a worker did die
+        runs[("ray, a worker killed", 2)] = rows
+        outcomes = [r["outcome"] for r in runs[("local", 1)]]
+        assert len(set(outcomes)) > 1, outcomes  # episodes that end in different ways
+        assert len(runs[("ray", 2)]) == len(eps)
+        _compare(runs, ("local", 1))
+
+
+@pytest.mark.slow
+def test_collection_is_the_same_on_ray_and_the_local_pool(ray_local, tmp_path, monkeypatch):
+    """Demonstration collection (ci shards of the real stacking world) on the local pool with
+    1 and 2 workers and on Ray with 2: the same file, demonstration by demonstration."""
+    import dataclasses
+
+    cfg = dataclasses.replace(load_config("stacking_data", "ci"), demos_per_task=2,
+                              test_demos_per_task=1, demos_per_shard=1)
+    files = {}
+    for backend, workers in (("local", 1), ("local", 2), ("ray", 2)):
+        monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / f"{backend}{workers}"))
+        E.configure(backend)
+        try:
+            files[(backend, workers)] = DemoFile(D.get_dataset(
+                dataclasses.replace(cfg, workers=workers), "train", progress=False)).load_all()
+        finally:
+            E.configure(None)
+    ref = files[("local", 1)]
+    assert sum(len(v) for v in ref.values()) >= 4
+    for key, got in files.items():
+        assert sorted(got) == sorted(ref), key
+        for task in ref:
+            for a, b in zip(ref[task], got[task]):
+                np.testing.assert_array_equal(a.actions, b.actions, err_msg=str(key))
+                for k in a.obs:
+                    np.testing.assert_array_equal(a.obs[k], b.obs[k])
+
+
+def test_ray_puts_shared_inputs_once_per_call(ray_local, monkeypatch):
+    import ray
+
+    puts = []
+    real = ray.put
+    monkeypatch.setattr(ray, "put", lambda value, **kw: puts.append(1) or real(value, **kw))
+    out = E.run_jobs(_scaled, [{"x": x} for x in range(6)], 2, progress=False,
+                     shared={"factor": np.ones(10)[0] * 2}, backend_name="ray")
+    assert out == [0, 2, 4, 6, 8, 10] and len(puts) == 1
+
+
+def test_a_failing_job_raises_its_error_under_ray(ray_local):
+    with pytest.raises(Exception, match="job 3 asked to fail"):
+        E.run_jobs(_pid_and_square, [{"x": 2}, {"x": 3, "fail": True}], 2, progress=False,
+                   backend_name="ray")
