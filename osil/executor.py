@@ -193,10 +193,14 @@ _GUARD_MESSAGE = (
     "module the script imports.")
 
 
-def _die_with_parent(parent: int) -> None:
-    """Pool initializer: a worker is killed when the process that started it dies (even by
-    SIGKILL), so that it cannot go on with a job, e.g. finish a collection shard after the
-    collection's lock is released and race the next run."""
+def _worker_init(parent: int) -> None:
+    """Pool initializer. A worker ignores SIGINT: an interrupt (Ctrl-C, a notebook kernel's
+    interrupt or shutdown reaches the whole process group) is the parent's to handle, which
+    then stops the pool, instead of every worker printing a KeyboardInterrupt traceback. And a
+    worker is killed when the process that started it dies (even by SIGKILL), so that it cannot
+    go on with a job, e.g. finish a collection shard after the collection's lock is released and
+    race the next run."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform.startswith("linux"):
         try:
             import ctypes
@@ -218,7 +222,7 @@ def worker_pool(workers: int, import_main: bool = False):
     pool = _POOLS.get(key)
     if pool is None:
         ctx = mp.get_context("spawn") if import_main else _ContextWithoutMain()
-        pool = _POOLS[key] = ctx.Pool(workers, initializer=_die_with_parent,
+        pool = _POOLS[key] = ctx.Pool(workers, initializer=_worker_init,
                                       initargs=(os.getpid(),))
     return pool
 

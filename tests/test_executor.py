@@ -30,6 +30,12 @@ def _pid_and_square(job: dict) -> tuple[int, int]:
     return os.getpid(), job["x"] ** 2
 
 
+def _sigint_ignored(job) -> bool:
+    import signal
+
+    return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+
+
 def _scaled(job: dict, shared: dict) -> int:
     return job["x"] * shared["factor"]
 
@@ -68,6 +74,14 @@ def test_shared_inputs_reach_every_job_and_on_done_sees_each_result():
                      shared={"factor": 3}, on_done=seen.append)
     assert out == seen == [0, 3, 6, 9, 12]
     assert E.run_jobs(_scaled, [{"x": 2}], 1, progress=False, shared={"factor": 5}) == [10]
+
+
+def test_pool_workers_leave_interrupts_to_the_parent():
+    """A kernel interrupt or shutdown signals the whole process group: the workers ignore it
+    (the parent stops the pool), so no worker prints a KeyboardInterrupt traceback."""
+    E.close_worker_pools()
+    assert E.run_jobs(_sigint_ignored, [0, 1], 2, progress=False) == [True, True]
+    E.close_worker_pools()
 
 
 def test_bad_backend_and_workers_are_refused(monkeypatch):
