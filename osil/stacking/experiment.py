@@ -16,22 +16,26 @@ methods in that many processes side by side (one BC pre-training stays in one pr
 Caching (the rule of :mod:`osil.provenance`): a run's files live in
 ``cache_dir()/stacking/policies/<hash>/`` where the hash (:func:`run_key`) covers the
 training-relevant config fields, the data's key (its config and code version) and the version of
-the learning code; ``<conditioning>_<head>_round0.pt`` (BC) and
-``<conditioning>_<head>_round<r>_lab<hash>.pt`` (DAgger round r >= 1; the hash is that of the
-labeller and ``dagger_beta``, :func:`labeller_tag`) are :class:`osil.train.Trainer` checkpoints
-(resume exactly; their history holds the stage-wise points), ``<...>_round<r>_lab<hash>_by<digest>
-_rollouts.pkl`` the labelled DAgger rollouts of round r, named by the digest of the weights that
-rolled out (:func:`rollouts_path`), and ``eval_<method>_<hash>.pkl`` an evaluation, keyed by the
-weights' digest, the ensemble and the episode count (:func:`evaluation_path`); while an
-evaluation or a round's rollouts run, their finished parts wait in ``<file>.parts/`` (a killed
-run resumes from them; removed once the file is written). Pickles and
-checkpoints carry a digest checked on load (``osil.io``). A checkpoint of another architecture or
-variant is refused with :class:`osil.train.CheckpointError`.
+the learning code (and, for a data-parallel run of N > 1 processes under torchrun, N and the
+version of :mod:`osil.distributed`: docs/distributed_training.md);
+``<conditioning>_<head>_round0.pt`` (BC) and ``<conditioning>_<head>_round<r>_lab<hash>.pt``
+(DAgger round r >= 1; the hash is that of the labeller and ``dagger_beta``,
+:func:`labeller_tag`) are :class:`osil.train.Trainer` checkpoints (resume exactly; their history
+holds the stage-wise points), ``<...>_round<r>_lab<hash>_by<digest>_rollouts.pkl`` the labelled
+DAgger rollouts of round r, named by the digest of the weights that rolled out
+(:func:`rollouts_path`), and ``eval_<method>_<hash>.pkl`` an evaluation, keyed by the weights'
+digest, the ensemble and the episode count (:func:`evaluation_path`); while an evaluation or a
+round's rollouts run, their finished parts wait in ``<file>.parts/`` (a killed run resumes from
+them; removed once the file is written). Pickles and checkpoints carry a digest checked on load
+(``osil.io``). A checkpoint of another architecture or variant is refused with
+:class:`osil.train.CheckpointError`.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
+import importlib
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -43,16 +47,17 @@ import pandas as pd
 from osil.config import StackingConfig, config_dict, config_hash, load_config
 from osil.io import cache_dir, load_pickle, save_pickle
 from osil.nn import set_torch_threads
-from osil.provenance import code_version, state_digest
+from osil.provenance import code_version, source_fingerprint, state_digest
 from osil.stacking import dagger as DG
 from osil.stacking import evaluation as EV
 from osil.stacking.dataset import data_key, layouts_for, load_dataset, seed_for, task_name
 from osil.stacking.methods import METHODS, PRETTY
-from osil.stacking.network import StackingNetConfig, StackingPolicyNet
+from osil.stacking.network import Demo, Observation, StackingNetConfig, StackingPolicyNet
 from osil.stacking.policy import (
     DEMO_EXTRAS,
     DEMO_OBS_KEYS,
     PairSampler,
+    TrainBatch,
     build_net,
     loss_fn,
     make_batch_fn,
@@ -148,9 +153,13 @@ def run_key(cfg: StackingConfig) -> dict:
     fields = config_dict(cfg)
     # torch_threads and the device: a reduction's float rounding depends on how many threads
     # split it, and CUDA kernels round differently from CPU ones
-    return {"train": {k: fields[k] for k in (*_TRAIN_FIELDS, "ema_decay", "torch_threads")},
-            "device": training_device(), "data": data_key(dcfg),
-            "code": code_version("stacking_policy")}
+    key = {"train": {k: fields[k] for k in (*_TRAIN_FIELDS, "ema_decay", "torch_threads")},
+           "device": training_device(), "data": data_key(dcfg),
+           "code": code_version("stacking_policy")}
+    world = _dist().world_size()
+    if world > 1:  # another float summation order, and the code that splits the batch
+        key["distributed"] = {"world_size": world, "code": _distributed_code()}
+    return key
 
 
 def training_device() -> str:
@@ -227,6 +236,122 @@ def rounds_of(cfg: StackingConfig, method: str) -> int:
     return cfg.dagger_rounds if METHODS[method]["dagger"] else 0
 
 
+# ------------------------------------------------------------------------------ distributed
+
+def _dist():
+    """:mod:`osil.distributed`, imported by name: its source enters the key of the runs that use
+    it (:func:`run_key` with ``world_size`` > 1), not ``provenance.CODE``, where editing it would
+    move the keys of one-process runs, which never train with it."""
+    return importlib.import_module("osil.distributed")
+
+
+@functools.lru_cache(maxsize=None)
+def _distributed_code() -> str:
+    """Fingerprint of :mod:`osil.distributed`'s source (refused once the file changed after
+    this process imported osil, as ``osil.provenance`` refuses the modules it keys)."""
+    import os
+
+    import osil
+    from osil.provenance import SourceChangedError
+
+    path = _dist().__file__
+    if os.path.getmtime(path) > osil.IMPORTED_AT:
+        raise SourceChangedError(f"{path} changed after this process imported osil: restart "
+                                 "the process so that the cache keys describe the code that runs")
+    return source_fingerprint(Path(path).read_text())[:16]
+
+
+def check_world_size(cfg: StackingConfig, world: int) -> None:
+    """Each rank takes ``batch_tasks / world`` demonstrations of every batch: refuse a batch
+    that does not split evenly."""
+    if cfg.batch_tasks % world:
+        raise ValueError(
+            f"batch_tasks={cfg.batch_tasks} does not split over {world} processes: each takes "
+            f"an equal share of a batch's demonstrations, so choose batch_tasks divisible by "
+            f"the number of processes (--nproc-per-node x nodes)")
+
+
+@dataclass
+class TrainShard:
+    """One rank's part of a :class:`~osil.stacking.policy.TrainBatch`; ``skip``: the temporal
+    dropout draws of the demonstrations before it (:func:`shard_loss_fn`)."""
+
+    batch: TrainBatch
+    skip: int
+
+
+def split_batch(batch: TrainBatch, rank: int, world: int) -> TrainShard:
+    """Rank ``rank``'s share of ``batch``: demonstrations ``[rank * B / world, (rank + 1) * B /
+    world)`` and the observation-action pairs conditioned on them, padded as in the whole batch
+    (frames and blocks), so that each pair sees what it sees in one process."""
+    d = batch.demo
+    B, T = d.mask.shape
+    if B % world:
+        raise ValueError(f"a batch of {B} demonstrations does not split over {world} processes: "
+                         "choose batch_tasks divisible by the number of processes")
+    lo, hi = rank * B // world, (rank + 1) * B // world
+    keep = (batch.demo_index >= lo) & (batch.demo_index < hi)  # (B_obs,)
+    part = TrainBatch(
+        Demo(d.blocks[lo:hi], d.robot[lo:hi], d.mask[lo:hi], d.block_mask[lo:hi]),
+        batch.stage_ends[lo:hi],
+        Observation(batch.obs.blocks[keep], batch.obs.robot[keep]),
+        batch.demo_index[keep] - lo, batch.target[keep], batch.seed)
+    return TrainShard(part, lo * T)
+
+
+def _loss_weight(model: StackingPolicyNet, target, last_grip):
+    """The total sample weight of ``StackingPolicyNet.loss`` (a weighted mean) on a batch: its
+    number of samples, or with ``grip_switch_weight`` != 1 the weights of that mean."""
+    import torch
+
+    w_switch = model.config.grip_switch_weight
+    if w_switch == 1.0:
+        return target.shape[0]
+    if target.is_floating_point():
+        grip = target[:, -1]
+    else:  # bin indices: the upper half of the grip bins opens
+        grip = target[:, -1].float() - (model.config.bins[-1] - 1) / 2
+    switch = (grip >= 0) != (last_grip.to(grip.device) >= 0)  # (B,)
+    return torch.where(switch, w_switch, 1.0).sum()
+
+
+def shard_loss_fn(model: StackingPolicyNet, shard: TrainShard):
+    """``(loss, weight)`` of one rank's shard for :class:`osil.distributed.DistributedTrainer`:
+    :func:`osil.stacking.policy.loss_fn` on it, and its total sample weight.
+
+    Temporal dropout draws one row of ``T`` uniform numbers per demonstration, in order, from a
+    generator seeded by the batch; the shard skips the draws of the demonstrations before it, so
+    each demonstration keeps the frames it keeps in one process (torch's CPU generator makes the
+    same numbers whether drawn at once or in pieces: tested)."""
+    import torch
+
+    dev = next(model.parameters()).device
+    batch = shard.batch.to(dev)
+    g = torch.Generator().manual_seed(batch.seed)  # CPU generator: device-independent frames
+    if shard.skip:
+        torch.rand(shard.skip, generator=g)
+    out = model(batch.demo, batch.obs, batch.demo_index, generator=g,
+                stage_ends=batch.stage_ends)
+    last_grip = batch.obs.robot[:, 1]
+    return (model.loss(out, batch.target, last_grip=last_grip),
+            _loss_weight(model, batch.target, last_grip))
+
+
+def _cached_on_main(path: Path, fn):
+    """:func:`_cached` on rank 0 only; the other ranks wait, then read rank 0's file."""
+    D = _dist()
+    if not D.is_distributed():
+        return _cached(path, fn)
+    out = _cached(path, fn) if D.is_main() else None
+    D.barrier()
+    if D.is_main():
+        return out
+    if not path.exists():
+        raise RuntimeError(f"rank {D.rank()} cannot see {path}, which rank 0 wrote: "
+                           "OSIL_CACHE_DIR must be storage shared by every node")
+    return load_pickle(path)
+
+
 @dataclass
 class TrainResult:
     method: str
@@ -243,9 +368,23 @@ def train_method(
     callbacks_for: Callable[[str, int], Sequence] | None = None,
     progress: bool = True,
 ) -> TrainResult:
-    """Train (or resume, or load) ``method``: BC pre-training, then its DAgger rounds."""
+    """Train (or resume, or load) ``method``: BC pre-training, then its DAgger rounds.
+
+    Under ``torchrun`` (``WORLD_SIZE`` > 1; :mod:`osil.stacking.train` is the launcher) every
+    round trains with :class:`osil.distributed.DistributedTrainer`: each rank takes
+    ``batch_tasks / WORLD_SIZE`` demonstrations of every batch (:func:`split_batch`), with the
+    loss normalised over the whole batch (:func:`shard_loss_fn`). Rank 0 alone collects missing
+    data, rolls out DAgger's policies and runs the callbacks (the stage-wise evaluation); the
+    other ranks wait and read its files. The run's files live under a key of their own
+    (:func:`run_key` holds the world size)."""
     set_torch_threads(cfg.torch_threads)
-    data = data or load_data(cfg, progress)
+    D = _dist()
+    D.init_from_env()
+    world = D.world_size()
+    if world > 1:
+        check_world_size(cfg, world)
+    # rank 0 collects missing data; the others then read its files
+    data = data or D.main_first(lambda: load_data(cfg, progress and D.is_main()))
     _check_data(cfg, data)
     nc = net_config(cfg, method)
     cond = _stem(cfg, method) if nc.action_head != "continuous" else nc.conditioning  # seeds
@@ -257,10 +396,13 @@ def train_method(
     for r in range(rounds_of(cfg, method) + 1):
         if r > 0:  # DAgger: roll out the previous round's policy, label, aggregate
             rpath = rollouts_path(cfg, method, r, policy)
-            new, rows = _cached(rpath, lambda parts, policy=policy, r=r: DG.collect_rollouts(
-                policy, data.train, cfg.dagger_episodes_per_task, seed_for(cfg.seed, cond, r),
-                bins=data.data_config.bins, copies=cfg.ensemble, workers=cfg.eval_workers,
-                batch_envs=cfg.batch_envs, expert_beta=cfg.dagger_beta ** r, parts_dir=parts))
+            # rank 0 rolls out; the other ranks read its file
+            new, rows = _cached_on_main(rpath, lambda parts, policy=policy, r=r: (
+                DG.collect_rollouts(
+                    policy, data.train, cfg.dagger_episodes_per_task,
+                    seed_for(cfg.seed, cond, r), bins=data.data_config.bins,
+                    copies=cfg.ensemble, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
+                    expert_beta=cfg.dagger_beta ** r, parts_dir=parts)))
             extra = DG.aggregate(extra, policy_view(new))  # the file keeps every observation
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
         sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra,
@@ -277,11 +419,14 @@ def train_method(
                 seed_for(cfg.seed, cond, "stagewise", r), copies=cfg.ensemble,
                 workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
                 per_stage=cfg.stagewise_episodes_per_stage or None))
-        trainer = Trainer(net, make_batch_fn(sampler), loss_fn, seed=seed,
-                          device=training_device(),
-                          meta=model_meta(cfg, method, r), checkpoint_path=path,
-                          iterations_per_epoch=cfg.iterations_per_epoch, checkpoint_every=1,
-                          callbacks=cbs, ema_decay=cfg.ema_decay)
+        common = dict(seed=seed, device=training_device(), meta=model_meta(cfg, method, r),
+                      checkpoint_path=path, iterations_per_epoch=cfg.iterations_per_epoch,
+                      checkpoint_every=1, callbacks=cbs, ema_decay=cfg.ema_decay)
+        if world > 1:  # callbacks (the stage-wise evaluation) run on rank 0
+            trainer = D.DistributedTrainer(net, make_batch_fn(sampler), shard_loss_fn,
+                                           split_fn=split_batch, **common)
+        else:
+            trainer = Trainer(net, make_batch_fn(sampler), loss_fn, **common)
         if trainer.iteration == 0 and prev_payload is not None:
             trainer.model.load_state_dict(prev_payload["model"])  # continue from round r-1
             trainer.optimizer.load_state_dict(prev_payload["optimizer"])
@@ -294,6 +439,8 @@ def train_method(
         offset += iterations
         seconds += trainer.train_seconds
         net, policy = trainer.model, trainer.eval_model  # the next round rolls out policy
+        if world > 1:
+            D.check_same(state_digest(policy), f"the weights of {method} after round {r}")
     hist = pd.concat(histories, ignore_index=True)
     return TrainResult(method, policy.eval(), hist, dagger_rows, seconds)
 
