@@ -96,6 +96,8 @@ NEUTRAL: dict[str, dict[str, str]] = {
                       "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG,
                       "osil.nn.attention": _VIA_CONFIG, "osil.stacking.methods": _VIA_CONFIG},
     "stacking_policy": {**_ALWAYS, **_DATA_KEYED, **_EXECUTOR,
+                        "osil.distributed": "keyed by experiment.run_key (its source "
+                        "fingerprint and the world size) for the runs that use it",
                         "osil.stats": "success intervals of tables, never cached",
                         "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG},
     "particle_data": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,

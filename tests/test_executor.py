@@ -120,6 +120,21 @@ def test_a_script_without_a_guard_runs_osil_jobs_on_the_pool(tmp_path):
     assert "bootstrapping" not in done.stderr
 
 
+def test_processes_of_the_spawn_context_do_not_run_a_script_again(tmp_path):
+    """What notebook 03's training processes start with (``experiment.run``)."""
+    done = _run_script(tmp_path, """
+        import os
+        from osil.executor import spawn_context
+        print("script ran")
+        p = spawn_context().Process(target=os.getpid)
+        p.start()
+        p.join()
+        print("exit code", p.exitcode)
+    """, timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.count("script ran") == 1 and "exit code 0" in done.stdout
+
+
 def test_a_script_job_function_without_a_guard_is_refused_at_once(tmp_path):
     done = _run_script(tmp_path, """
         from osil.executor import run_jobs

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import importlib
 import shutil
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -45,6 +44,7 @@ import numpy as np
 import pandas as pd
 
 from osil.config import StackingConfig, config_dict, config_hash, load_config
+from osil.executor import spawn_context
 from osil.io import cache_dir, load_pickle, save_pickle
 from osil.nn import set_torch_threads
 from osil.provenance import code_version, source_fingerprint, state_digest
@@ -239,10 +239,13 @@ def rounds_of(cfg: StackingConfig, method: str) -> int:
 # ------------------------------------------------------------------------------ distributed
 
 def _dist():
-    """:mod:`osil.distributed`, imported by name: its source enters the key of the runs that use
-    it (:func:`run_key` with ``world_size`` > 1), not ``provenance.CODE``, where editing it would
-    move the keys of one-process runs, which never train with it."""
-    return importlib.import_module("osil.distributed")
+    """:mod:`osil.distributed`. Its source enters the key of the runs that use it
+    (:func:`run_key` with ``world_size`` > 1), not ``provenance.CODE`` (it is declared in
+    ``provenance.NEUTRAL``), where editing it would move the keys of one-process runs, which
+    never train with it."""
+    from osil import distributed
+
+    return distributed
 
 
 @functools.lru_cache(maxsize=None)
@@ -706,8 +709,6 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
     the last as their checkpoints complete (:func:`_parent_jobs`), and then loads everything
     from the cache. Which process evaluates a policy changes no number.
     """
-    import multiprocessing as mp
-
     methods = resolve_methods(cfg, methods or cfg.methods, progress)
     data = load_data(cfg, progress)
     if cfg.train_workers > 1:
@@ -715,7 +716,7 @@ def run(cfg: StackingConfig, methods: Sequence[str] | None = None, callbacks_for
         sub = dataclasses.replace(cfg, eval_workers=max(1, cfg.eval_workers // len(groups)))
         jobs = _parent_jobs(cfg, groups)
         parent_evaluates = sorted({m for m, r in jobs if r == 0})
-        ctx = mp.get_context("spawn")
+        ctx = spawn_context()  # its processes do not import a calling script (no guard needed)
         procs = []
         for i, g in enumerate(groups):
             log = run_dir(cfg) / f"train_{i}.log"
