@@ -93,8 +93,14 @@ def _tuple(cfg, name: str, check_item: Callable[[str, Any], Any], what: str, *,
     if isinstance(value, list):
         value = tuple(value)
     if not isinstance(value, tuple):
-        hint = (f": for a single entry write ({value!r},)"
-                if isinstance(value, (str, numbers.Number)) else "")
+        if isinstance(value, str) and value.strip()[:1] in "[(":
+            # papermill's -p passes every value as text; only -y parses lists
+            hint = (f": a notebook parameter given as `-p {name} \"{value}\"` arrives as text; "
+                    f"pass a list with papermill's -y: `-y \"{name}: {value}\"`")
+        elif isinstance(value, (str, numbers.Number)):
+            hint = f": for a single entry write ({value!r},)"
+        else:
+            hint = ""
         raise TypeError(f"{label} must be a tuple of {what}, got {value!r} "
                         f"({type(value).__name__}){hint}")
     if length is not None and len(value) != length:

@@ -177,6 +177,13 @@ def test_a_bare_value_for_a_tuple_field_gets_a_hint():
         StackingConfig(methods="bc")
 
 
+def test_a_list_passed_as_text_says_to_use_papermills_yaml_option():
+    """``papermill -p landmarks "[2, 10]"`` hands the notebook the string '[2, 10]'."""
+    with pytest.raises(TypeError, match=r"arrives as text; pass a list with papermill's -y: "
+                                        r"`-y \"landmarks: \[2, 10\]\"`"):
+        load_config("particle", "ci", landmarks="[2, 10]")
+
+
 def test_optional_fields_say_what_none_means():
     with pytest.raises(ValueError, match=r"max_stages must be >= 1, got 0 \(or None: all"):
         StackingConfig(max_stages=0)

@@ -50,3 +50,8 @@ def test_notebooks_are_stripped_and_parameterised():
         assert len(tagged) == 1, f"{path.name}: exactly one parameters cell"
         assert "scale" in "".join(cells[tagged[0]]["source"])
         assert not any(c.get("outputs") for c in cells), f"{path.name} has outputs"
+        # nbformat 4.5 cell ids (a missing one is a warning today, an error in nbformat 6)
+        ids = [c.get("id") for c in cells]
+        assert (nb["nbformat"], nb["nbformat_minor"]) >= (4, 5) and all(ids), \
+            f"{path.name}: cells without ids; run nbformat.validator.normalize on it"
+        assert len(set(ids)) == len(ids), f"{path.name}: repeated cell ids"
