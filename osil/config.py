@@ -624,21 +624,15 @@ class StackingConfig:
 
 
 def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: every stage count (1-7 train, 2-8 test) within ~2.5 h of notebook 03 on 2 cores
-    # (uncached, datasets cached by notebook 01); priced by benchmarks/stacking_workload.py,
-    # the measurements behind each choice are in the README ("Block stacking at small").
-    # - batch_grouping + max_frames_per_stage: the training levers for long demonstrations
-    #   (batches of one stage count pad little; at most 8 frames a stage, where p = 0.8 alone
-    #   keeps ~11 of a ~55-step stage); benchmarks/stacking_policy.py measures both.
-    # - dropout_p 0.8, not 0.95: demonstrations at the control rate (~50 steps a stage); 0.95
-    #   keeps ~3 frames a stage, and BC learned far worse with it (README).
+    # small: every stage count (1-7 train, 2-8 test) on 2 cores in an afternoon; what each
+    # choice measured is in docs/long_horizons.md and docs/results.md.
+    # - batch_grouping + max_frames_per_stage: long demonstrations pad little and cost about
+    #   their number of stages, not their length in steps.
+    # - dropout_p 0.8, not 0.95: at the control rate 0.95 keeps ~3 frames a stage.
     # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
-    # - evaluation: >= 100 episodes per (split, stage count) cell, each task its share
-    #   (3 test layouts of 8 stages get 34 each): ~3.3 of the <= 6 CPU-h the workload
-    #   benchmark prices, so the DAgger round before the last is not evaluated
-    #   (eval_dagger_rounds; success against iterations keeps BC and the final round).
-    # - stage-wise points: 20 one-stage episodes per stage index (not per task and stage:
-    #   1 150 episodes a point with 140 tasks).
+    # - evaluation is most of the budget: >= 100 episodes per (split, stage count) cell, and
+    #   the DAgger round before the last is not evaluated (eval_dagger_rounds).
+    # - stage-wise points: 20 one-stage episodes per stage index, not per task and stage.
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,

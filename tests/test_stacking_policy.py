@@ -507,6 +507,28 @@ def test_tables_beside_the_paper_carry_intervals_and_counts():
     assert "bc paper" in t.columns  # the paper's column beside ours
 
 
+def test_the_readers_tables_hold_one_cell_per_method_and_stage_count():
+    """Tables 3-4 as written to figures/: the paper's names, one 'rate [lo, hi] (n=...)' cell
+    per method and stage count beside the paper's number, '-' where the paper has none."""
+    from osil.plotting import rate_cell
+    from osil.stacking.report import paper_table
+
+    rng = np.random.default_rng(1)
+    rows = [{"split": "test", "stages": s, "method": m, "success": bool(rng.random() < 0.5)}
+            for s in (2, 3) for m in ("dagger", "bc_continuous") for _ in range(5 + s)]
+    evals = pd.DataFrame(rows)
+    t = paper_table(evals, "test")
+    assert list(t.columns) == [("DAGGER", "ours"), ("DAGGER", "paper"),
+                               ("BC (l2 head)", "ours"), ("BC (l2 head)", "paper")]
+    g = evals[(evals.stages == 2) & (evals.method == "dagger")]
+    assert t.loc[2, ("DAGGER", "ours")] == rate_cell(int(g.success.sum()), len(g))
+    assert t.loc[2, ("DAGGER", "paper")] == "94.9%"  # Table 4, two stages
+    assert t.loc[3, ("DAGGER", "paper")] == "-"  # the paper's test tasks skip three stages
+    assert (t[("BC (l2 head)", "paper")] == "-").all()  # not one of the paper's policies
+    with pytest.raises(ValueError, match="no evaluation episodes of split 'train'"):
+        paper_table(evals, "train")
+
+
 @pytest.mark.parametrize("conditioning", ["final_state", "snapshot", "full"])
 def test_only_the_full_demonstration_reads_the_temporal_dropout_rate(conditioning):
     # Final state and Snapshot train to the same weights whatever dropout_p says (so their

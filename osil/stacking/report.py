@@ -146,6 +146,33 @@ def beside_paper(evals: pd.DataFrame, split: str) -> pd.DataFrame:
     return out.loc[[s for s in out.index if s in ours]]  # the stage counts we evaluated
 
 
+def paper_table(evals: pd.DataFrame, split: str) -> pd.DataFrame:
+    """Table 3 (``split="train"``) or 4 (``"test"``) as a reader sees it: one row per number of
+    stages we evaluated; per method (the paper's names, in its order) our cell
+    ``"91.8% [88.6, 94.1] (n=400)"`` (95% Wilson interval) beside the paper's number, ``"-"``
+    where the paper has none (a method or stage count it did not report)."""
+    from osil.plotting import rate_cell
+
+    paper = reference.TABLE_3 if split == "train" else reference.TABLE_4
+    ev = evals[evals["split"] == split]
+    if ev.empty:
+        raise ValueError(f"no evaluation episodes of split {split!r}: the evaluations hold "
+                         f"{sorted(evals['split'].unique())}")
+    counts = ev.groupby(["stages", "method"])["success"].agg(["sum", "count"])
+    stages = sorted(ev["stages"].unique())
+    out = {}
+    for m in [m for m in PRETTY if m in set(ev["method"])]:
+        name = PRETTY[m]
+        out[(name, "ours")] = [rate_cell(int(counts.loc[(s, m), "sum"]),
+                                         int(counts.loc[(s, m), "count"]))
+                               if (s, m) in counts.index else "-" for s in stages]
+        out[(name, "paper")] = [f"{paper.loc[s, m]:.1f}%" if m in paper and s in paper.index
+                                else "-" for s in stages]
+    table = pd.DataFrame(out, index=pd.Index(stages, name="stages"))
+    table.columns = pd.MultiIndex.from_tuples(table.columns, names=["policy", ""])
+    return table
+
+
 def head_comparison(cfg: StackingConfig, evals: pd.DataFrame) -> pd.DataFrame:
     """BC and DAGGER on the full demonstration with each action head: success, 95% interval,
     episodes per split, stages, ``algorithm`` (BC / DAGGER) and ``head`` (``l2`` / ``CE``), from
@@ -335,7 +362,7 @@ def plot_success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame, axes=N
 
 
 __all__ = [
-    "COMPARISONS", "beside_paper", "breakdown_beside_paper", "compare_methods",
+    "COMPARISONS", "beside_paper", "paper_table", "breakdown_beside_paper", "compare_methods",
     "head_comparison", "plot_stagewise_curves",
     "plot_success_by_iterations", "plot_success_by_stages", "rates_long",
     "success_by_iterations", "success_by_stages", "workload",
