@@ -492,3 +492,31 @@ def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, t
     (folder / "dagger.pt").write_bytes(bytes(raw))
     with pytest.raises(CorruptFileError):
         shipped.load_policy(cfg, "dagger")
+
+
+def test_tables_5_and_6_as_a_reader_sees_them():
+    """One 'rate [lo, hi] (n=...)' cell per size and stage count (Table 5) or relabelling
+    (Table 6) beside the paper's number; the paired table names its columns."""
+    from osil.plotting import rate_cell
+    from osil.significance import paired_difference
+
+    rng = np.random.default_rng(3)
+    rows = [{"task": f"t{s}", "episode": e, "start_stage": 0, "stages": s, "copies": k,
+             "success": bool(rng.random() < 0.5)}
+            for s in (1, 2) for e in range(8) for k in (1, 10)]
+    sweep = pd.DataFrame(rows)
+    t5 = S.ensemble_paper_table(S.ensemble_table(sweep))
+    g = sweep[(sweep.stages == 2) & (sweep.copies == 10)]
+    assert t5.loc[2, ("10 copies", "ours")] == rate_cell(int(g.success.sum()), len(g))
+    assert t5.loc[2, ("10 copies", "paper")] == "94.6%"  # Table 5, 2 stages, 10 copies
+    pairs = S.ensemble_pairs_table(S.ensemble_pairs(sweep, reference=1))
+    d = paired_difference(g.success.to_numpy(),
+                          sweep[(sweep.stages == 2) & (sweep.copies == 1)].success.to_numpy())
+    cell = pairs.loc[(10, 2), "difference to 1 copy (points)"]
+    assert cell.startswith(f"{100 * d.difference:+.1f} [") and pairs.loc[(10, 2),
+                                                                         "paired episodes"] == 8
+    rel = pd.DataFrame([{"layout": lay, "success": bool(i % 3 == 0)}
+                        for lay in ("abcd", "bacd") for i in range(6)])
+    t6 = S.relabelling_paper_table(S.relabelling_table(rel))
+    assert list(t6.index) == ["abcd", "bacd"]
+    assert t6.loc["abcd", "ours"] == rate_cell(2, 6) and t6.loc["bacd", "paper"] == "92.0%"

@@ -294,6 +294,61 @@ def relabelling_table(rows: pd.DataFrame) -> pd.DataFrame:
     return out
 
 
+def _cell(rate: float, episodes: int) -> str:
+    from osil.plotting import rate_cell
+
+    n = int(episodes)
+    return rate_cell(int(round(rate * n)), n)
+
+
+def ensemble_paper_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Table 5 as a reader sees it, from :func:`ensemble_table`: per number of stages and
+    ensemble size our ``"83.3% [66.4, 92.7] (n=30)"`` beside the paper's number (``"-"``
+    where it has none)."""
+    from osil import reference
+
+    out = {}
+    for k in table.columns.get_level_values("copies").unique():
+        t = table[k]
+        out[(f"{k} copies", "ours")] = [_cell(r, n) for r, n in zip(t["success"], t["episodes"])]
+        out[(f"{k} copies", "paper")] = [
+            f"{reference.TABLE_5.loc[s, k]:.1f}%" if k in reference.TABLE_5
+            and s in reference.TABLE_5.index else "-" for s in t.index]
+    res = pd.DataFrame(out, index=table.index)
+    res.columns = pd.MultiIndex.from_tuples(res.columns, names=["ensemble", ""])
+    return res
+
+
+def ensemble_pairs_table(pairs: pd.DataFrame, reference_copies: int = 1) -> pd.DataFrame:
+    """:func:`ensemble_pairs` as a reader sees it: per ensemble size and number of stages, the
+    difference in points with its paired 95% interval, the discordant episodes and the exact
+    McNemar p-value."""
+    rows = []
+    for key, r in pairs.iterrows():
+        copies, stages = key if isinstance(key, tuple) else (key, None)
+        rows.append({
+            "copies": copies, "stages": stages,
+            f"difference to {reference_copies} copy (points)":
+                f"{100 * r['difference']:+.1f} [{100 * r['diff_low']:+.1f}, "
+                f"{100 * r['diff_high']:+.1f}]",
+            "only this size succeeded": int(r["a_only"]),
+            f"only {reference_copies} copy succeeded": int(r["b_only"]),
+            "paired episodes": int(r["pairs"]), "McNemar p": f"{r['p_value']:.3f}"})
+    return pd.DataFrame(rows).set_index(["copies", "stages"])
+
+
+def relabelling_paper_table(table: pd.DataFrame) -> pd.DataFrame:
+    """Table 6 as a reader sees it, from :func:`relabelling_table`: per relabelling our cell
+    with its interval and episodes beside the paper's number."""
+    from osil import reference
+
+    names = [str(t).replace("_", " ") for t in table.index]
+    return pd.DataFrame({
+        "ours": [_cell(r, n) for r, n in zip(table["success"], table["episodes"])],
+        "paper": [f"{reference.TABLE_6[t]:.1f}%" if t in reference.TABLE_6.index else "-"
+                  for t in names]}, index=pd.Index(names, name="layout"))
+
+
 # ------------------------------------------------------------------------------ one episode
 
 @dataclass
@@ -577,7 +632,7 @@ def plot_relabellings(table: pd.DataFrame, ax=None, paper: bool = True):
     n = int(table["episodes"].median())
     ax.set(ylabel="success (%)", ylim=(0, 105),
            title=f"Relabellings of one training task ({n} episodes each)")
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0), frameon=False)
     return ax
 
 
@@ -615,7 +670,10 @@ def plot_breakdown(evals: pd.DataFrame, methods: Sequence[str], axes=None, paper
     handles, labels = axes[0].get_legend_handles_labels()
     handles.append(plt.Line2D([], [], color="k", ls="--", lw=0.8))
     labels.append("paper (boundaries)")
-    axes[-1].legend(handles, labels, fontsize=7, loc="lower left")
+    # below the panels: inside, it would cover the areas of some policy
+    axes[0].figure.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(labels),
+                          bbox_to_anchor=(0.5, -0.02), frameon=False)
+    axes[0].figure.subplots_adjust(bottom=0.25)
     return axes
 
 
