@@ -512,9 +512,9 @@ def test_tables_5_and_6_as_a_reader_sees_them():
     pairs = S.ensemble_pairs_table(S.ensemble_pairs(sweep, reference=1))
     d = paired_difference(g.success.to_numpy(),
                           sweep[(sweep.stages == 2) & (sweep.copies == 1)].success.to_numpy())
-    cell = pairs.loc[(10, 2), "difference to 1 copy (points)"]
-    assert cell.startswith(f"{100 * d.difference:+.1f} [") and pairs.loc[(10, 2),
-                                                                         "paired episodes"] == 8
+    cell = pairs.loc["10 copies, 2 stages", "difference to 1 copy (points)"]
+    assert cell.startswith(f"{100 * d.difference:+.1f} [")
+    assert pairs.loc["10 copies, 2 stages", "paired episodes"] == 8
     rel = pd.DataFrame([{"layout": lay, "success": bool(i % 3 == 0)}
                         for lay in ("abcd", "bacd") for i in range(6)])
     t6 = S.relabelling_paper_table(S.relabelling_table(rel))

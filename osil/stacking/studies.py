@@ -310,8 +310,9 @@ def ensemble_paper_table(table: pd.DataFrame) -> pd.DataFrame:
     out = {}
     for k in table.columns.get_level_values("copies").unique():
         t = table[k]
-        out[(f"{k} copies", "ours")] = [_cell(r, n) for r, n in zip(t["success"], t["episodes"])]
-        out[(f"{k} copies", "paper")] = [
+        name = f"{k} cop{'y' if k == 1 else 'ies'}"
+        out[(name, "ours")] = [_cell(r, n) for r, n in zip(t["success"], t["episodes"])]
+        out[(name, "paper")] = [
             f"{reference.TABLE_5.loc[s, k]:.1f}%" if k in reference.TABLE_5
             and s in reference.TABLE_5.index else "-" for s in t.index]
     res = pd.DataFrame(out, index=table.index)
@@ -327,14 +328,14 @@ def ensemble_pairs_table(pairs: pd.DataFrame, reference_copies: int = 1) -> pd.D
     for key, r in pairs.iterrows():
         copies, stages = key if isinstance(key, tuple) else (key, None)
         rows.append({
-            "copies": copies, "stages": stages,
+            "comparison": f"{copies} copies, {stages} stage{'s' if stages != 1 else ''}",
             f"difference to {reference_copies} copy (points)":
                 f"{100 * r['difference']:+.1f} [{100 * r['diff_low']:+.1f}, "
                 f"{100 * r['diff_high']:+.1f}]",
             "only this size succeeded": int(r["a_only"]),
             f"only {reference_copies} copy succeeded": int(r["b_only"]),
-            "paired episodes": int(r["pairs"]), "McNemar p": f"{r['p_value']:.3f}"})
-    return pd.DataFrame(rows).set_index(["copies", "stages"])
+            "paired episodes": int(r["pairs"]), "McNemar p": float(r["p_value"])})
+    return pd.DataFrame(rows).set_index("comparison")
 
 
 def relabelling_paper_table(table: pd.DataFrame) -> pd.DataFrame:
