@@ -36,14 +36,17 @@ def figures_dir(scale: str) -> Path:
 
 
 def git_commit() -> str:
-    """The current commit (with ``-dirty`` if the tree has uncommitted changes), or 'unknown'."""
+    """The current commit (with ``-dirty`` if the tree has uncommitted changes outside
+    ``figures/``), or 'unknown'."""
     try:
         root = repo_root()
         sha = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            ["git", "status", "--porcelain", "--untracked-files=no"],
+            # the outputs themselves (figures/ and its manifest) do not make the code dirty
+            ["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
+             ":(exclude)figures"],
             cwd=root, capture_output=True, text=True, check=True,
         ).stdout.strip()
         return sha + ("-dirty" if dirty else "")

@@ -132,3 +132,26 @@ def test_reference_tables_cover_the_paper():
     assert len(reference.table(6)) == 24
     with pytest.raises(ValueError, match="Tables 1-11"):
         reference.table(12)
+
+
+def test_the_recorded_commit_is_dirty_for_code_changes_not_for_figures(tmp_path, monkeypatch):
+    """A rerun over uncommitted figures (their manifest is tracked) still records a clean
+    commit; an edited source does not."""
+    import subprocess
+
+    from osil import figures as F
+
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "figures").mkdir()
+    (tmp_path / "figures" / "manifest.json").write_text("{}")
+    (tmp_path / "code.py").write_text("x = 1\n")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
+    monkeypatch.setattr(F, "repo_root", lambda: tmp_path)
+    (tmp_path / "figures" / "manifest.json").write_text('{"a": 1}')
+    assert not F.git_commit().endswith("-dirty")
+    (tmp_path / "code.py").write_text("x = 2\n")
+    assert F.git_commit().endswith("-dirty")
