@@ -673,7 +673,7 @@ def plot_breakdown(evals: pd.DataFrame, methods: Sequence[str], axes=None, paper
     labels.append("paper (boundaries)")
     # below the panels: inside, it would cover the areas of some policy
     axes[0].figure.legend(handles, labels, fontsize=8, loc="lower center", ncol=len(labels),
-                          bbox_to_anchor=(0.5, -0.02), frameon=False)
+                          bbox_to_anchor=(0.5, -0.1), frameon=False)
     axes[0].figure.subplots_adjust(bottom=0.25)
     return axes
 
