@@ -131,3 +131,103 @@ def _write(img: np.ndarray, texts) -> np.ndarray:
     for x, y, text in texts:
         draw.text((x, y), text, fill=(0, 0, 0))
     return np.asarray(pil)
+
+
+def block_pixels(env, camera: str | int = DEFAULT_CAMERA, *, height: int, width: int,
+                 cam=None) -> np.ndarray:
+    """(B, 2) pixel coordinates (x right, y down) where the centre of each block of ``env``
+    projects in a ``height`` x ``width`` frame from ``camera``; ``cam``: a ``dm_control``
+    ``Camera`` of that size to reuse."""
+    from dm_control.mujoco.engine import Camera
+
+    cam = cam or Camera(env.physics, height=height, width=width, camera_id=camera)
+    pos = np.asarray(env.task.observe()["block_pos"], float)  # (B, 3)
+    xyw = np.c_[pos, np.ones(len(pos))] @ cam.matrix.T  # (B, 3) homogeneous pixels
+    return xyw[:, :2] / xyw[:, 2:3]
+
+
+def lettered_key_frames(layout: str, seed: int, noise_std: float = 0.0, height: int = 360,
+                        width: int = 480, camera: str = "front") -> list[dict]:
+    """The key frames of one scripted demonstration (the start and the end of every stage,
+    the demonstration of ``osil.stacking.dataset.demonstration_key_frames``, appendix Figures
+    10 and 11, left halves), each a dict with ``label``, ``step``, ``image`` and ``pixels``
+    (:func:`block_pixels`, to letter the blocks: :func:`plot_key_frames`). Raises
+    ``RuntimeError`` without offscreen GL."""
+    from dm_control.mujoco.engine import Camera
+
+    from osil.stacking.demonstrator import ScriptedPolicy
+    from osil.stacking.task import load
+
+    rng = np.random.default_rng(seed)
+    env = load(layout, seed=rng)
+    policy = ScriptedPolicy.for_env(env, noise_std=noise_std, rng=rng)
+    lay = env.task.layout
+    ts = env.reset()
+    cam = Camera(env.physics, height=height, width=width, camera_id=camera)
+
+    def shot(label: str, step: int) -> dict:
+        return {"label": label, "step": step,
+                "image": frame(env, camera, height=height, width=width),
+                "pixels": block_pixels(env, camera, height=height, width=width, cam=cam)}
+
+    frames = [shot("start", 0)]
+    done, t = 0, 0
+    while not ts.last():
+        ts = env.step(policy(ts.observation))
+        t += 1
+        now = env.task.stages_completed()
+        while now > done:
+            src, dst = lay.stages[done]
+            done += 1
+            frames.append(shot(f"stage {done}: {chr(97 + src)} on {chr(97 + dst)} (step {t})",
+                               t))
+    env.close()
+    return frames
+
+
+def key_frames_table(frames):
+    """What :func:`plot_key_frames` writes over the rendered frames: one row per key frame and
+    block with the frame's ``label`` and ``step``, the block's ``letter`` and its ``x``, ``y``
+    in pixels (``width`` x ``height`` of the frame)."""
+    import pandas as pd
+
+    rows = []
+    for i, f in enumerate(frames):
+        h, w = f["image"].shape[:2]
+        for b, (x, y) in enumerate(np.asarray(f["pixels"])):
+            rows.append({"frame": i, "label": f["label"], "step": f["step"],
+                         "letter": chr(97 + b), "x": round(float(x), 1),
+                         "y": round(float(y), 1), "width": w, "height": h})
+    return pd.DataFrame(rows)
+
+
+def plot_key_frames(frames, title: str = "", cols: int = 4, letters=None):
+    """A grid of key frames (:func:`lettered_key_frames`) with each block's letter written on
+    it (white with a black outline, from ``letters``, a :func:`key_frames_table`, or the
+    frames' own ``pixels``)."""
+    import matplotlib.patheffects as pe
+    import matplotlib.pyplot as plt
+
+    rows = -(-len(frames) // cols)
+    h, w = frames[0]["image"].shape[:2]
+    fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, (3.4 * h / w + 0.3) * rows + 0.4),
+                             squeeze=False)
+    for ax in axes.flat:
+        ax.axis("off")
+    for i, (ax, f) in enumerate(zip(axes.flat, frames)):
+        ax.imshow(f["image"])
+        if letters is not None:
+            sel = letters[letters["frame"] == i]
+            marks = zip(sel["letter"], sel["x"], sel["y"])
+        else:
+            marks = ((chr(97 + b), x, y) for b, (x, y) in enumerate(np.asarray(f["pixels"])))
+        for letter, x, y in marks:
+            if 0 <= x < w and 0 <= y < h:
+                ax.text(x, y, letter, ha="center", va="center", fontsize=8, weight="bold",
+                        color="white",
+                        path_effects=[pe.withStroke(linewidth=2.2, foreground="black")])
+        ax.set_title(f["label"], fontsize=9)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
