@@ -292,32 +292,3 @@ def breakdown_by(df: pd.DataFrame, by: str = "stages") -> pd.DataFrame:
     out = 100 * counts.div(counts.sum(axis=1), axis=0)
     out["episodes"] = counts.sum(axis=1)
     return out
-
-
-def demonstration_key_frames(
-    layout: str, seed: int, noise_std: float = 0.0, height: int = 240, width: int = 320,
-    camera: str = "front",
-) -> list[tuple[str, np.ndarray]]:
-    """Frames of one scripted demonstration: the start and the end of every stage
-    (appendix Figures 10 and 11, left halves). Raises ``RuntimeError`` without offscreen GL."""
-    from osil.stacking.demonstrator import ScriptedPolicy
-    from osil.stacking.render import frame
-    from osil.stacking.task import load
-
-    rng = np.random.default_rng(seed)
-    env = load(layout, seed=rng)
-    policy = ScriptedPolicy.for_env(env, noise_std=noise_std, rng=rng)
-    lay = env.task.layout
-    ts = env.reset()
-    frames = [("start", frame(env, camera, height=height, width=width))]
-    done, t = 0, 0
-    while not ts.last():
-        ts = env.step(policy(ts.observation))
-        t += 1
-        now = env.task.stages_completed()
-        while now > done:
-            src, dst = lay.stages[done]
-            done += 1
-            label = f"stage {done}: {chr(97 + src)} on {chr(97 + dst)} (step {t})"
-            frames.append((label, frame(env, camera, height=height, width=width)))
-    return frames
