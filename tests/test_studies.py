@@ -520,3 +520,34 @@ def test_tables_5_and_6_as_a_reader_sees_them():
     t6 = S.relabelling_paper_table(S.relabelling_table(rel))
     assert list(t6.index) == ["abcd", "bacd"]
     assert t6.loc["abcd", "ours"] == rate_cell(2, 6) and t6.loc["bacd", "paper"] == "92.0%"
+
+
+def test_figure_a5_redraws_from_its_saved_table(tmp_path):
+    """The figure drawn from the sweep's rows and from its table read back from csv is the
+    same figure (points and interval ends)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(5)
+    sweep = pd.DataFrame([{"task": f"t{s}", "episode": e, "start_stage": 0, "stages": s,
+                           "copies": k, "success": bool(rng.random() < 0.4)}
+                          for s in (1, 2, 3) for e in range(9) for k in (1, 5)])
+    table = S.ensemble_figure_table(sweep)
+    table.to_csv(tmp_path / "a5.csv")
+    back = pd.read_csv(tmp_path / "a5.csv", index_col=["copies", "stages"])
+
+    def drawn(data):
+        ax = S.plot_ensembles(data)
+        out = [np.asarray(line.get_xydata()) for line in ax.lines]
+        plt.close(ax.figure)
+        return out
+
+    a, b = drawn(sweep), drawn(back)
+    assert len(a) == len(b) > 0
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(x, y)
+    g = sweep[(sweep.copies == 5) & (sweep.stages == 2)]
+    assert back.loc[(5, 2), "episodes"] == len(g)
+    assert back.loc[(5, 2), "success"] == pytest.approx(g.success.mean())

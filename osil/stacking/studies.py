@@ -588,24 +588,34 @@ def _errorbar(ax, x, t, label, color, marker="o", offset=0.0):
                 color=color, capsize=2, lw=1, ms=4, label=label)
 
 
-def plot_ensembles(sweep: pd.DataFrame, ax=None, paper: bool = True):
+def ensemble_figure_table(sweep: pd.DataFrame) -> pd.DataFrame:
+    """What appendix Figure 5 is drawn from: per ensemble size and number of stages, success,
+    its 95% interval and episodes (index ``(copies, stages)``), from the sweep's rows."""
+    parts = [EV.success_table(g, by=["stages"]).assign(copies=int(k)).reset_index()
+             for k, g in sweep.groupby("copies")]
+    return pd.concat(parts, ignore_index=True).set_index(["copies", "stages"]).sort_index()
+
+
+def plot_ensembles(data: pd.DataFrame, ax=None, paper: bool = True):
     """Appendix Figure 5: success (95% intervals) by number of stages for each ensemble size,
-    training and test tasks pooled; the paper's Table 5 as open markers."""
+    training and test tasks pooled; the paper's Table 5 as open markers. ``data``: the sweep's
+    rows, or their :func:`ensemble_figure_table` (e.g. read back from its csv)."""
     import matplotlib.pyplot as plt
 
     from osil import reference
 
+    table = ensemble_figure_table(data) if "episode" in data.columns else data
     ax = ax or plt.subplots(figsize=(7, 3.6))[1]
-    sizes = sorted(sweep["copies"].unique())
+    sizes = sorted(table.index.get_level_values("copies").unique())
     colors = plt.get_cmap("tab10")
     for i, k in enumerate(sizes):
-        t = EV.success_table(sweep[sweep["copies"] == k], by=["stages"])
+        t = table.xs(k, level="copies")
         _errorbar(ax, t.index, t, f"{k} ours", colors(i), offset=0.06 * (i - len(sizes) / 2))
         if paper and k in reference.TABLE_5.columns:
             ref = reference.TABLE_5[k].reindex(t.index)
             ax.plot(ref.index, ref.to_numpy(), "D", mfc="none", color=colors(i), ms=6,
                     label=f"{k} paper")
-    n = sweep.groupby(["copies", "stages"]).size().groupby("stages").first()
+    n = table["episodes"].groupby(level="stages").first().astype(int)
     ax.set_xticks(list(n.index), [f"{s}\n(n={c})" for s, c in n.items()])
     ax.set(xlabel="number of stages (episodes per size)", ylabel="success (%)",
            title="Ensembles of downsampled demonstrations", ylim=(0, 105))
@@ -781,10 +791,11 @@ def demonstration_key_frames(frames: Sequence[np.ndarray], demo: StoredDemo, lay
 
 __all__ = [
     "ENSEMBLE_SIZES", "EPISODE_KEY", "OUTCOME_COLORS", "RELABEL_LAYOUT", "Watched",
-    "demonstration_key_frames", "embedded_frames", "ensemble_episodes", "ensemble_pairs",
+    "demonstration_key_frames", "embedded_frames", "ensemble_episodes", "ensemble_figure_table",
+    "ensemble_pairs", "ensemble_pairs_table", "ensemble_paper_table",
     "ensemble_sweep", "ensemble_table", "evaluate_relabellings", "key_frames",
     "label_block_letters", "load_heldout", "main_episode", "plot_block_attention",
     "plot_breakdown", "plot_demo_attention", "plot_ensembles", "plot_key_frames",
     "plot_relabellings", "policy_spec", "relabelled_demos", "relabelled_demos_path",
-    "relabelling_table", "replay_demonstration", "watch_episode",
+    "relabelling_paper_table", "relabelling_table", "replay_demonstration", "watch_episode",
 ]
