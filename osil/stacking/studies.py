@@ -457,14 +457,12 @@ def label_block_letters(env, img: np.ndarray, camera: str = "front", cam=None) -
     """``img`` (a frame of ``env``'s current state from ``camera``) with each block's letter
     drawn where the block's centre projects; ``cam``: a ``dm_control`` ``Camera`` of that size
     to reuse (one is made otherwise)."""
-    from dm_control.mujoco.engine import Camera
     from PIL import Image, ImageDraw
 
+    from osil.stacking.render import block_pixels
+
     h, w = img.shape[:2]
-    cam = cam or Camera(env.physics, height=h, width=w, camera_id=camera)
-    pos = np.asarray(env.task.observe()["block_pos"], float)  # (N, 3)
-    xyw = np.c_[pos, np.ones(len(pos))] @ cam.matrix.T  # (N, 3) homogeneous pixels
-    pix = xyw[:, :2] / xyw[:, 2:3]  # (N, 2)
+    pix = block_pixels(env, camera, height=h, width=w, cam=cam)  # (N, 2)
     out = Image.fromarray(np.ascontiguousarray(img))
     draw = ImageDraw.Draw(out)
     for i, (x, y) in enumerate(pix):
