@@ -632,14 +632,16 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
     # - evaluation is most of the budget: >= 100 episodes per (split, stage count) cell, and
     #   the DAgger round before the last is not evaluated (eval_dagger_rounds).
+    # - eval_workers 4 with train_workers 2: each training process evaluates with 2 workers,
+    #   so the process that finishes last uses both cores, not one (speed only, in no key).
     # - stage-wise points: 20 one-stage episodes per stage index, not per task and stage.
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
         eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
-        train_workers=2, dropout_p=0.8, max_frames_per_stage=8, batch_grouping="stages",
-        ema_decay=0.999,
+        train_workers=2, eval_workers=4, dropout_p=0.8, max_frames_per_stage=8,
+        batch_grouping="stages", ema_decay=0.999,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
