@@ -40,8 +40,8 @@ import pandas as pd
 import torch
 
 from osil.data.hdf5 import Demo as StoredDemo
-from osil.nn import set_torch_threads
 from osil.executor import run_jobs
+from osil.nn import set_torch_threads
 from osil.stacking.dataset import layout_of, seed_for
 from osil.stacking.layouts import Layout
 from osil.stacking.outcomes import Outcome

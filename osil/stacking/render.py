@@ -149,8 +149,8 @@ def block_pixels(env, camera: str | int = DEFAULT_CAMERA, *, height: int, width:
 def lettered_key_frames(layout: str, seed: int, noise_std: float = 0.0, height: int = 360,
                         width: int = 480, camera: str = "front") -> list[dict]:
     """The key frames of one scripted demonstration (the start and the end of every stage;
-    appendix Figures 10 and 11, left halves), each a dict with ``label``, ``step``, ``image`` and ``pixels``
-    (:func:`block_pixels`, to letter the blocks: :func:`plot_key_frames`). Raises
+    appendix Figures 10 and 11, left halves), each a dict with ``label``, ``step``, ``image``
+    and ``pixels`` (:func:`block_pixels`, to letter the blocks: :func:`plot_key_frames`). Raises
     ``RuntimeError`` without offscreen GL."""
     from dm_control.mujoco.engine import Camera
 

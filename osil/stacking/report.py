@@ -247,6 +247,9 @@ def breakdown_beside_paper(evals: pd.DataFrame, method: str) -> pd.DataFrame:
 
 # One colour per policy on every stacking figure (Okabe-Ito, osil.plotting): Demo grey (light
 # enough for the black interval lines on it), the paper's four policies first, the variants after.
+VIRIDIS_MAX = 0.85
+"""The top of the viridis range that ordered series (stage counts) use."""
+
 METHOD_COLOURS = {
     "demo": "#999999", "bc": OKABE_ITO["blue"], "dagger": OKABE_ITO["orange"],
     "snapshot": OKABE_ITO["bluish green"], "final_state": OKABE_ITO["vermillion"],
@@ -566,7 +569,9 @@ def plot_success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame, axes=N
     t = success_by_iterations(cfg, rounds)
     methods = [m for m in PRETTY if m in set(t["method"])]
     all_stages = sorted(t["stages"].unique())  # one colour per stage count on every panel
-    colour_of = {s: plt.cm.viridis(i / max(1, len(all_stages) - 1))
+    # stage counts are ordered: a sequential map, stopped short of viridis' pale yellow end,
+    # which is hard to see on white
+    colour_of = {s: plt.cm.viridis(VIRIDIS_MAX * i / max(1, len(all_stages) - 1))
                  for i, s in enumerate(all_stages)}
     if axes is None:
         _, axes = plt.subplots(len(methods), 2, figsize=(10, 2.9 * len(methods)),
@@ -580,7 +585,8 @@ def plot_success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame, axes=N
                 colour = colour_of[s]
                 ax.errorbar(g["iterations"] / 1000, 100 * g["success"],
                             yerr=interval_errorbars(g["success"], g["ci_low"], g["ci_high"]),
-                            marker="o", ms=3, capsize=2, color=colour, label=f"{s} stages")
+                            marker="o", ms=3, capsize=2, color=colour,
+                            label=f"{s} stage{'' if s == 1 else 's'}")
                 if m in ref.columns and s in ref.index:
                     ax.scatter([g["iterations"].max() / 1000], [ref.loc[s, m]], marker="_",
                                s=120, color=colour, zorder=3)

@@ -605,13 +605,15 @@ def plot_ensembles(data: pd.DataFrame, ax=None, paper: bool = True):
     table = ensemble_figure_table(data) if "episode" in data.columns else data
     ax = ax or plt.subplots(figsize=(7, 3.6))[1]
     sizes = sorted(table.index.get_level_values("copies").unique())
-    colors = plt.get_cmap("tab10")
+    from osil.plotting import qualitative_colours
+
+    colours = qualitative_colours(len(sizes))
     for i, k in enumerate(sizes):
         t = table.xs(k, level="copies")
-        _errorbar(ax, t.index, t, f"{k} ours", colors(i), offset=0.06 * (i - len(sizes) / 2))
+        _errorbar(ax, t.index, t, f"{k} ours", colours[i], offset=0.06 * (i - len(sizes) / 2))
         if paper and k in reference.TABLE_5.columns:
             ref = reference.TABLE_5[k].reindex(t.index)
-            ax.plot(ref.index, ref.to_numpy(), "D", mfc="none", color=colors(i), ms=6,
+            ax.plot(ref.index, ref.to_numpy(), "D", mfc="none", color=colours[i], ms=6,
                     label=f"{k} paper")
     n = table["episodes"].groupby(level="stages").first().astype(int)
     ax.set_xticks(list(n.index), [f"{s}\n(n={c})" for s, c in n.items()])
