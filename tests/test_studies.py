@@ -248,6 +248,83 @@ def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci
         S.ensemble_pairs(sweep, reference=5)
 
 
+def _same_demo(a, b, exact=True):
+    check = np.testing.assert_array_equal if exact else (
+        lambda x, y: np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7))
+    assert a.obs and set(a.obs) <= set(b.obs) and set(a.extras) <= set(b.extras)
+    check(a.actions, b.actions)
+    for k in a.obs:
+        check(a.obs[k], b.obs[k])
+    for k in a.extras:
+        check(a.extras[k], b.extras[k])
+
+
+@pytest.mark.slow
+def test_the_first_heldout_slots_are_the_heldout_files_and_only_they_are_collected(
+        monkeypatch, ci_cache):
+    from osil.config import load_config
+
+    cfg, _, _ = _ci(monkeypatch, ci_cache)  # the whole held-out file, collected
+    whole = S.load_heldout(cfg, progress=False)
+    assert not any(isinstance(d, S.HeldoutDemos) for d in whole.heldout.values())
+    lazy = S.load_heldout(cfg, progress=False, first=True)
+    assert sorted(lazy.heldout) == sorted(whole.heldout) and lazy.key == whole.key
+    task = sorted(lazy.heldout)[-1]
+    d = lazy.heldout[task]
+    assert isinstance(d, S.HeldoutDemos) and len(d) == len(whole.heldout[task]) == 2
+    assert d.collected() == 0
+    S.prefetch_heldout(lazy, {task: 1}, progress=False)
+    assert d.collected() == 1 and all(lazy.heldout[t].collected() == 0 for t in lazy.heldout
+                                      if t != task)
+    _same_demo(d[0], whole.heldout[task][0])
+    _same_demo(d[-1], whole.heldout[task][1])  # read: collected with the slot before it
+    assert d.collected() == 2
+    # the watched episode: the same episode, and no other slot of its task read
+    fresh = S.load_heldout(cfg, progress=False, first=True)
+    ep, ref = S.main_episode(cfg, fresh, task, 0), S.main_episode(cfg, whole, task, 0)
+    assert {k: ep[k] for k in ("seed", "demo_slot", "split")} == {
+        k: ref[k] for k in ("seed", "demo_slot", "split")}
+    _same_demo(ep["demo"], ref["demo"])
+    assert fresh.heldout[task].collected() == ref["demo_slot"] + 1
+    # what notebook 04 reads is collected by the prefetch: the sweep then collects nothing
+    sc = load_config("stacking_studies", "ci", ensemble_min_episodes_per_cell=3)
+    fresh = S.load_heldout(cfg, progress=False, first=True)
+    need = S.heldout_needed(cfg, sc, fresh)
+    S.prefetch_heldout(fresh, need, progress=False)
+
+    def must_not_collect(*a, **kw):
+        raise AssertionError("a held-out slot was collected after the prefetch")
+
+    monkeypatch.setattr(S, "collect_heldout_first", must_not_collect)
+    episodes = S.ensemble_episodes(cfg, fresh, sc.ensemble_min_episodes_per_cell)
+    eps = EV.make_episodes(fresh.heldout, episodes, 0, fresh.split_of)
+    assert len(eps) == sum(episodes.values())
+    S.main_episode(cfg, fresh, S.watched_task(fresh, sc), sc.attention_episode)
+
+
+@pytest.mark.slow
+def test_first_slots_of_a_task_of_several_shards_are_its_shards_demonstrations(
+        monkeypatch, tmp_path):
+    """Slots beyond the first shard: the shard of each slot is cut, not the first one
+    repeated."""
+    from osil.config import load_config
+    from osil.stacking.dataset import _collect_shard, _shards, task_name
+
+    monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path))
+    dcfg = dataclasses.replace(load_config("stacking_data", "ci"), demos_per_shard=1,
+                               test_demos_per_task=3, workers=1)
+    task = task_name(_shards(dcfg, "heldout")[0]["layout"])
+    got = S.collect_heldout_first(dcfg, {task: 2}, progress=False)[task]
+    mine = [sh for sh in _shards(dcfg, "heldout") if task_name(sh["layout"]) == task][:2]
+    want = [_collect_shard(sh)[task][0] for sh in mine]
+    assert len(got) == 2
+    for a, b in zip(got, want):
+        _same_demo(a, b, exact=False)
+    assert not np.array_equal(got[0].actions[:5], got[1].actions[:5])  # two different shards
+    with pytest.raises(ValueError, match="has not"):
+        S.collect_heldout_first(dcfg, {task: 4}, progress=False)
+
+
 @pytest.mark.slow
 def test_relabelled_demonstrations_show_their_own_layout_and_are_evaluated(monkeypatch,
                                                                           ci_cache):

@@ -57,18 +57,165 @@ EPISODE_KEY = ("task", "episode", "start_stage")
 
 # ------------------------------------------------------------------------------ data
 
-def load_heldout(cfg: StackingConfig, progress: bool = True) -> X.StackingData:
+def load_heldout(cfg: StackingConfig, progress: bool = True, first: bool | None = None
+                 ) -> X.StackingData:
     """``cfg``'s data with only the held-out demonstrations (what conditioning and evaluation
-    read; ``train`` is empty): a fresh clone with shipped policies collects this split alone
-    (about a third of notebook 01's collection)."""
-    from osil.stacking.dataset import load_dataset
+    read; ``train`` is empty).
+
+    Where the held-out file is cached (notebook 01 ran), it is read whole. Otherwise (``first``
+    None) or with ``first=True`` nothing is collected yet: each task's demonstrations are a
+    :class:`HeldoutDemos`, which collects the first slots a study reads when it first reads
+    them, exactly as the held-out file has them (tested). :func:`prefetch_heldout` collects
+    what a study will read in one parallel pass first: a fresh clone with shipped policies
+    then collects the slots notebook 04 reads (about a fifth of the held-out split) instead of
+    the whole split. ``first=False``: collect (or read) the whole file."""
+    from osil.stacking.dataset import dataset_path, load_dataset
 
     dcfg = load_config("stacking_data", cfg.data_scale)
     split_of = X._split_of(cfg)
-    held = load_dataset(dcfg, "heldout", progress, obs_keys=P.DEMO_OBS_KEYS,
-                        extras=P.DEMO_EXTRAS)
+    if first is None:
+        first = not dataset_path(dcfg, "heldout").exists()
+    if first:
+        total = _heldout_counts(dcfg)
+        held = {t: HeldoutDemos(dcfg, t, total[t]) for t in split_of}
+    else:
+        held = load_dataset(dcfg, "heldout", progress, obs_keys=P.DEMO_OBS_KEYS,
+                            extras=P.DEMO_EXTRAS)
     return X.StackingData({}, {t: d for t, d in held.items() if t in split_of}, split_of, dcfg,
                           X.data_identity(cfg))
+
+
+def _heldout_counts(dcfg) -> dict[str, int]:
+    from osil.stacking.dataset import _shards
+
+    out: dict[str, int] = {}
+    for shard in _shards(dcfg, "heldout"):
+        t = task_name(shard["layout"])
+        out[t] = out.get(t, 0) + shard["count"]
+    return out
+
+
+def _first_path(dcfg, first: Mapping[str, int]):
+    key = {"data": data_key(dcfg), "heldout_first": {t: int(n) for t, n in sorted(first.items())}}
+    return (cache_dir() / FAMILY / config_hash(data_key(dcfg)) / "heldout_first"
+            / f"{config_hash(key)}.h5"), config_hash(key)
+
+
+def collect_heldout_first(dcfg, first: Mapping[str, int], progress: bool = True
+                          ) -> dict[str, list[StoredDemo]]:
+    """The first ``first[task]`` held-out demonstrations of each task, collected (resumably, in
+    the data config's workers) into a file of their own and read back as the held-out file's
+    are: the same shards with fewer successes asked for, so the same random streams give the
+    same demonstrations (each attempt bound kept at the whole shard's)."""
+    from osil.config import config_dict
+    from osil.data.collect import collect_sharded
+    from osil.data.hdf5 import DemoFile
+    from osil.stacking.dataset import _collect_shard, _shards
+
+    total = _heldout_counts(dcfg)
+    bad = {t: n for t, n in first.items() if t not in total or not 1 <= int(n) <= total[t]}
+    if bad:
+        raise ValueError(f"held-out slots asked for that the data config has not: {bad} (each "
+                         f"task has {dcfg.test_demos_per_task}; tasks: {sorted(total)[:6]} ...)")
+    shards, start_of = [], {}
+    for shard in _shards(dcfg, "heldout"):
+        t = task_name(shard["layout"])
+        start = start_of.get(t, 0)
+        start_of[t] = start + shard["count"]
+        want = int(first.get(t, 0)) - start
+        if want > 0:  # the shard's seed and attempt bound, fewer successes
+            shards.append({**shard, "count": min(want, shard["count"])})
+    # longest layouts first, so that no long shard starts last (a task's shards keep their order)
+    shards.sort(key=lambda sh: -Layout.parse(sh["layout"]).num_stages)
+    path, key = _first_path(dcfg, first)
+    lays = {task_name(sh["layout"]): Layout.parse(sh["layout"]) for sh in shards}
+    collect_sharded(
+        path, shards, _collect_shard, family=FAMILY, env_kwargs={"options": {}},
+        config={**config_dict(dcfg), "split": "heldout (first slots)"}, config_hash=key,
+        task_attrs={t: {"layout": str(lay), "stages": lay.num_stages, "blocks": lay.num_blocks}
+                    for t, lay in lays.items()},
+        workers=dcfg.workers, progress=progress,
+    )
+    return DemoFile(path, family=FAMILY).load_all(P.DEMO_OBS_KEYS, P.DEMO_EXTRAS)
+
+
+class HeldoutDemos(Sequence):
+    """One task's held-out demonstrations, of which only the first are collected: its length is
+    the held-out split's count per task (so episode ``e`` is conditioned on slot ``e mod len``,
+    as with the whole file), and reading a slot not collected yet collects it with every slot
+    before it (one shard's slots come from one random stream). Pickles with what it holds."""
+
+    def __init__(self, dcfg, task: str, total: int, demos: Sequence[StoredDemo] = ()):
+        self.dcfg, self.task, self.total, self.demos = dcfg, task, int(total), list(demos)
+
+    def __len__(self) -> int:
+        return self.total
+
+    def collected(self) -> int:
+        """How many leading slots are in memory."""
+        return len(self.demos)
+
+    def ensure(self, n: int, progress: bool = False) -> None:
+        """Collect (or read from the cache) the first ``n`` slots."""
+        if n > len(self.demos):
+            self.demos = collect_heldout_first(self.dcfg, {self.task: n}, progress)[self.task]
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[k] for k in range(*i.indices(self.total))]
+        k = int(i) + (self.total if int(i) < 0 else 0)
+        if not 0 <= k < self.total:
+            raise IndexError(f"{self.task} has held-out slots 0..{self.total - 1}, not {i}")
+        self.ensure(k + 1)
+        return self.demos[k]
+
+    def __repr__(self) -> str:
+        return f"HeldoutDemos({self.task!r}, {len(self.demos)} of {self.total} collected)"
+
+
+def prefetch_heldout(data: X.StackingData, first: Mapping[str, int], progress: bool = True
+                     ) -> None:
+    """Collect, in one parallel pass, the first ``first[task]`` held-out slots of each task
+    whose :class:`HeldoutDemos` has fewer (nothing where the whole file was read)."""
+    lazy = {t: d for t, d in data.heldout.items() if isinstance(d, HeldoutDemos)}
+    todo = {t: min(int(n), len(lazy[t])) for t, n in first.items()
+            if t in lazy and int(n) > lazy[t].collected()}
+    if not todo:
+        return
+    got = collect_heldout_first(data.data_config, todo, progress)
+    for t, demos in got.items():
+        lazy[t].demos = demos
+
+
+def heldout_needed(cfg: StackingConfig, sc, data: X.StackingData,
+                   evals: pd.DataFrame | None = None) -> dict[str, int]:
+    """How many leading held-out slots per task notebook 04 reads for the studies config ``sc``:
+    the ensemble sweep's episodes, the watched episode and, with ``evals`` (the main
+    evaluation) and ``sc.videos``, the first episode of each outcome of ``sc.method``."""
+    need: dict[str, int] = {}
+
+    def add(task: str, episode: int) -> None:
+        slot = episode % len(data.heldout[task])
+        need[task] = max(need.get(task, 0), slot + 1)
+
+    for t, n in ensemble_episodes(cfg, data, sc.ensemble_min_episodes_per_cell).items():
+        for e in range(n):
+            add(t, e)
+    task = watched_task(data, sc)
+    if task in data.heldout:
+        add(task, sc.attention_episode)
+    if evals is not None and sc.videos:
+        rows = evals[evals["method"] == sc.method].sort_values(["stages", "task", "episode"])
+        for _, g in rows.groupby("outcome"):
+            add(g.iloc[0]["task"], int(g.iloc[0]["episode"]))
+    return need
+
+
+def watched_task(data: X.StackingData, sc) -> str:
+    """The task whose execution Figures 4 and 8-11 watch: ``sc.attention_layout``, or the first
+    test task."""
+    return (sc.attention_layout
+            or sorted(t for t, s in data.split_of.items() if s == "test")[0]).replace(" ", "_")
 
 
 def main_episode(cfg: StackingConfig, data: X.StackingData, task: str, episode: int) -> dict:
@@ -80,8 +227,12 @@ def main_episode(cfg: StackingConfig, data: X.StackingData, task: str, episode: 
     if not 0 <= episode < n:
         raise ValueError(f"the main evaluation has episodes 0..{n - 1} of {task!r}, not "
                          f"{episode}")
-    eps = EV.make_episodes({task: data.heldout[task]}, {task: n},
-                           seed_for(cfg.seed, "evaluation"), data.split_of)
+    held = data.heldout[task]
+    slot = episode % len(held)
+    # only this episode's demonstration is read (a HeldoutDemos collects no other slot)
+    demos = [held[slot] if k == slot else None for k in range(len(held))]
+    eps = EV.make_episodes({task: demos}, {task: n}, seed_for(cfg.seed, "evaluation"),
+                           data.split_of)
     return eps[episode]
 
 
@@ -93,10 +244,12 @@ def policy_spec(cfg: StackingConfig, method: str, net: N.StackingPolicyNet,
                                                                       "ensemble"))
 
 
-def workload(cfg: StackingConfig, sc, data: X.StackingData) -> pd.DataFrame:
+def workload(cfg: StackingConfig, sc, data: X.StackingData,
+             first: Mapping[str, int] | None = None) -> pd.DataFrame:
     """What notebook 04 runs for the studies config ``sc`` (``StackingStudiesConfig``) when
     nothing of it is cached: episodes per phase with their step bound (time limits), and the
-    demonstrations it collects. The main evaluation's ensemble size is read, not run."""
+    demonstrations it collects (with ``first``, :func:`heldout_needed`: the held-out slots
+    not collected yet). The main evaluation's ensemble size is read, not run."""
     from osil.stacking.task import STEPS_PER_STAGE
 
     steps = {t: STEPS_PER_STAGE * layout_of(t).num_stages for t in data.heldout}
@@ -106,7 +259,15 @@ def workload(cfg: StackingConfig, sc, data: X.StackingData) -> pd.DataFrame:
     sizes = [k for k in sc.ensemble_sizes if k != cfg.ensemble]
     lays = relabellings(sc.relabel_layout)
     rl = STEPS_PER_STAGE * Layout.parse(sc.relabel_layout).num_stages
-    rows = [
+    rows = []
+    if first:
+        missing = {t: int(n) for t, n in first.items() if isinstance(data.heldout.get(t),
+                   HeldoutDemos) and int(n) > data.heldout[t].collected()}
+        if missing:
+            rows.append({"phase": "held-out demonstrations", "item": f"{len(missing)} tasks",
+                         "unit": "demonstrations", "count": sum(missing.values()),
+                         "max_steps": None})
+    rows += [
         {"phase": "ensemble sweep", "item": f"sizes {sizes}", "unit": "episodes",
          "count": sweep_eps * len(sizes), "max_steps": sweep_steps * len(sizes)},
         {"phase": "relabellings", "item": f"{len(lays)} tasks", "unit": "demonstrations",
@@ -794,7 +955,8 @@ __all__ = [
     "demonstration_key_frames", "embedded_frames", "ensemble_episodes", "ensemble_figure_table",
     "ensemble_pairs", "ensemble_pairs_table", "ensemble_paper_table",
     "ensemble_sweep", "ensemble_table", "evaluate_relabellings", "key_frames",
-    "label_block_letters", "load_heldout", "main_episode", "plot_block_attention",
+    "label_block_letters", "load_heldout", "HeldoutDemos", "prefetch_heldout", "heldout_needed",
+    "watched_task", "collect_heldout_first", "main_episode", "plot_block_attention",
     "plot_breakdown", "plot_demo_attention", "plot_ensembles", "plot_key_frames",
     "plot_relabellings", "policy_spec", "relabelled_demos", "relabelled_demos_path",
     "relabelling_paper_table", "relabelling_table", "replay_demonstration", "watch_episode",
