@@ -3,8 +3,8 @@
     python benchmarks/gpu_check.py                     # on a CUDA machine
     python benchmarks/gpu_check.py --device cpu --quick  # the same steps, tiny, on a CPU
 
-THIS SCRIPT HAS NOT RUN ON A GPU YET: it was written and run on a CPU only (``--device cpu
---quick``). Its first CUDA run is the check.
+UNTESTED ON A GPU: only ``--device cpu --quick`` has been run; its first CUDA run is the
+check.
 
 Steps, each printed as PASS / FAIL (exit status 1 if any fails):
 

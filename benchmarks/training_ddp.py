@@ -8,7 +8,7 @@ Prints, measured side by side in one run, training samples/s of the ``small`` pr
 ``max_frames_per_stage`` frames a stage) through the real sampler, collation, temporal dropout
 and loss:
 
-* one process with 2 torch threads (:class:`osil.train.Trainer`, as a run trains today);
+* one process with 2 torch threads (:class:`osil.train.Trainer`, one process);
 * two processes with 1 thread each (:class:`osil.distributed.DistributedTrainer`, gloo): every
   process draws the whole batch and trains on half of its demonstrations;
 

@@ -25,14 +25,14 @@ Checkpoints are written by rank 0 only (atomically, as :class:`osil.train.Traine
 then every rank waits at a barrier; every rank resumes from the same file. With N > 1 the
 checkpoint's ``meta`` holds ``world_size``: a checkpoint of another N (or of one process) is
 refused with :class:`osil.train.CheckpointError`, since continuing it would not give the run
-of either N. One process writes exactly today's ``meta``.
+of either N. One process writes the one-process ``meta`` (no ``world_size``).
 
 Callbacks run on rank 0 only (they evaluate, plot or log), except those with a true
-``all_ranks`` attribute, which run on every rank (a callback that changes the training state,
-e.g. the weight average, must, or the ranks would part ways). After the callbacks, rank 0's
-epoch row (with the metrics its callbacks added) is sent to every rank, so all ranks keep the
-same ``history``. The weight average (``ema_decay``) is kept on every rank: the weights are the
-same on all of them after every step, so are the averages.
+``all_ranks`` attribute, which run on every rank (a callback that changes the training state
+must, or the ranks would part ways; the weight average is kept in ``step``, not a callback).
+After the callbacks, rank 0's epoch row (with the metrics its callbacks added) is sent to every
+rank, so all ranks keep the same ``history``. The weight average (``ema_decay``) is kept on
+every rank: the weights are the same on all of them after every step, so are the averages.
 
 Waiting ranks (while rank 0 evaluates or rolls out) sit in a collective for as long as
 ``OSIL_DIST_TIMEOUT_S`` (default 24 h); if a rank fails, ``torchrun`` stops the others.

@@ -14,7 +14,10 @@ change speed, never results (tested for both backends and for 1 and 2 workers).
 
   - ``local``: this process's spawn pool of ``workers`` processes, started on first use and
     reused by later calls (a spawn start imports torch and MuJoCo, ~1.5-2 s a worker). A call
-    with ``workers <= 1`` runs in this process. ``shared`` is sent with every job.
+    with ``workers <= 1`` runs in this process. ``shared`` is sent with every job. A worker
+    that dies (killed, out of memory) stops the call with :class:`WorkerDiedError` (the pool
+    is a ``concurrent.futures.ProcessPoolExecutor``, which notices; ``multiprocessing.Pool``
+    would wait for the lost job forever); a rerun resumes what was saved.
   - ``ray``: one Ray task per job (``num_cpus=1``), at most as many running as the cluster has
     CPUs; ``shared`` goes to the object store once per call (``ray.put``), so large inputs
     (policy weights, demonstrations) are not copied per job. A task whose worker process dies is
@@ -58,6 +61,10 @@ _settings: dict[str, Any] = {"backend": None, "address": None}
 
 class ScriptGuardError(RuntimeError):
     """A script starts worker processes at import time (no ``__main__`` guard)."""
+
+
+class WorkerDiedError(RuntimeError):
+    """A worker process of the local pool died during a call (killed, out of memory)."""
 
 
 def configure(backend: str | None = None, address: str | None = None) -> None:
@@ -122,7 +129,7 @@ class _Call:
 
 # ------------------------------------------------------------------------------ local pool
 
-_POOLS: dict[tuple[int, bool], Any] = {}  # (workers, workers import __main__) -> Pool
+_POOLS: dict[tuple[int, bool], Any] = {}  # (workers, workers import __main__) -> pool
 _PREP_LOCK = threading.Lock()
 
 
@@ -214,43 +221,73 @@ def _worker_init(parent: int) -> None:
 
 
 def worker_pool(workers: int, import_main: bool = False):
-    """This process's spawn pool of ``workers`` processes, started on first use and reused by
-    every later call. Idle workers keep their memory (~0.5 GB each) until
-    :func:`close_worker_pools` or the end of the process. Jobs must not rely on a fresh process:
-    every osil job sets its torch threads and seeds from the job."""
+    """This process's spawn pool (a ``ProcessPoolExecutor``) of ``workers`` processes, started
+    on first use and reused by every later call. Idle workers keep their memory (~0.5 GB each)
+    until :func:`close_worker_pools` or the end of the process. Jobs must not rely on a fresh
+    process: every osil job sets its torch threads and seeds from the job."""
+    from concurrent.futures import ProcessPoolExecutor
+
     key = (workers, import_main)
     pool = _POOLS.get(key)
     if pool is None:
         ctx = mp.get_context("spawn") if import_main else _ContextWithoutMain()
-        pool = _POOLS[key] = ctx.Pool(workers, initializer=_worker_init,
-                                      initargs=(os.getpid(),))
+        pool = _POOLS[key] = ProcessPoolExecutor(workers, mp_context=ctx,
+                                                 initializer=_worker_init,
+                                                 initargs=(os.getpid(),))
     return pool
+
+
+def worker_pids(pool) -> set[int]:
+    """The pids of ``pool``'s worker processes (started so far)."""
+    return set((getattr(pool, "_processes", None) or {}).keys())
+
+
+def _stop(pool) -> None:
+    """Stop ``pool`` now: queued jobs cancelled, running ones killed (``shutdown`` alone would
+    wait for them), the processes reaped."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        if p.is_alive():
+            p.kill()
+    for p in procs:
+        p.join()
+    pool.shutdown(wait=True)
 
 
 def close_worker_pools() -> None:
     """Stop the pools :func:`worker_pool` started (registered to run at exit)."""
     while _POOLS:
         _, pool = _POOLS.popitem()
-        pool.terminate()
-        pool.join()
+        _stop(pool)
 
 
 atexit.register(close_worker_pools)
 
 
 def _run_local(fn, jobs, workers, progress, shared, desc, on_done) -> list:
+    from concurrent.futures.process import BrokenProcessPool
+
     import_main = _from_main(fn)
     if import_main:
         _check_script_guard()
     pool = worker_pool(workers, import_main)
     try:
-        return _gather(pool.imap(_Call(fn, shared), jobs), len(jobs), progress, desc, on_done)
+        try:
+            results = pool.map(_Call(fn, shared), jobs)
+            return _gather(results, len(jobs), progress, desc, on_done)
+        except BrokenProcessPool as exc:
+            raise WorkerDiedError(
+                "a worker process of the local pool died (killed, e.g. by the out-of-memory "
+                "killer, or it failed to start) and its job with it, so this call stops. Rerun "
+                "it: collection and "
+                "evaluations resume from what they saved; if memory ran out, use fewer workers "
+                "(the config's workers / eval_workers).") from exc
     except BaseException:
         key = (workers, import_main)
         if _POOLS.get(key) is pool:
             del _POOLS[key]
-        pool.terminate()
-        pool.join()
+        _stop(pool)
         raise
 
 
@@ -273,7 +310,7 @@ def ray_init(workers: int | None = None, address: str | None = None) -> None:
         return
     address = address or _settings["address"] or os.environ.get(ENV_ADDRESS)
     # osil's modules travel with the workers' PYTHONPATH, so a checkout that is not installed
-    # (or a worktree of one) runs its own code on the workers
+    # runs its own code on the workers
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
         p for p in (root, os.environ.get("PYTHONPATH")) if p),

@@ -36,6 +36,14 @@ def _sigint_ignored(job) -> bool:
     return signal.getsignal(signal.SIGINT) == signal.SIG_IGN
 
 
+def _dies(job: dict) -> int:
+    import signal
+
+    if job.get("die"):
+        os.kill(os.getpid(), signal.SIGKILL)  # as the out-of-memory killer does
+    return job["x"]
+
+
 def _scaled(job: dict, shared: dict) -> int:
     return job["x"] * shared["factor"]
 
@@ -48,7 +56,7 @@ def test_run_jobs_reuses_its_workers_and_keeps_job_order():
     first = E.run_jobs(_pid_and_square, jobs, workers=2, progress=False)
     second = E.run_jobs(_pid_and_square, jobs, workers=2, progress=False)
     assert [s for _, s in first] == [s for _, s in second] == [x * x for x in range(6)]
-    pool = set(p.pid for p in E._POOLS[(2, False)]._pool)
+    pool = E.worker_pids(E._POOLS[(2, False)])
     pids1, pids2 = {p for p, _ in first}, {p for p, _ in second}
     assert os.getpid() not in pids1 and pids1 <= pool and pids2 <= pool  # the same processes
     E.close_worker_pools()
@@ -66,6 +74,26 @@ def test_a_failing_job_stops_the_pool_and_the_next_call_starts_a_fresh_one():
     out = E.run_jobs(_pid_and_square, [{"x": 4}, {"x": 5}], workers=2, progress=False)
     assert [s for _, s in out] == [16, 25] and E._POOLS[(2, False)] is not old
     E.close_worker_pools()
+
+
+def test_a_worker_killed_mid_call_stops_the_call_instead_of_hanging():
+    import signal
+
+    def hung(*_):
+        raise AssertionError("run_jobs still waiting 60 s after its worker was killed")
+
+    E.close_worker_pools()
+    previous = signal.signal(signal.SIGALRM, hung)
+    signal.alarm(60)
+    try:
+        with pytest.raises(E.WorkerDiedError, match="worker process of the local pool died"):
+            E.run_jobs(_dies, [{"x": 1}, {"x": 2, "die": True}, {"x": 3}], 2, progress=False)
+        assert (2, False) not in E._POOLS  # dropped, its workers stopped
+        assert E.run_jobs(_dies, [{"x": 4}, {"x": 5}], 2, progress=False) == [4, 5]
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, previous)
+        E.close_worker_pools()
 
 
 def test_shared_inputs_reach_every_job_and_on_done_sees_each_result():
