@@ -795,11 +795,13 @@ def plot_relabellings(table: pd.DataFrame, ax=None, paper: bool = True):
     x = np.arange(len(table))
     y = 100 * table["success"].to_numpy()
     err = [y - 100 * table["ci_low"].to_numpy(), 100 * table["ci_high"].to_numpy() - y]
-    ax.bar(x, y, color="#4c72b0", label="ours (95% interval)")
+    from osil.plotting import OKABE_ITO, PAPER_MARK
+
+    ax.bar(x, y, color=OKABE_ITO["blue"], label="ours (95% interval)")
     ax.errorbar(x, y, yerr=err, fmt="none", ecolor="black", capsize=2, lw=1)
     if paper:
         ref = reference.TABLE_6.reindex([str(t).replace("_", " ") for t in table.index])
-        ax.plot(x, ref.to_numpy(), "D", mfc="none", color="#dd8452", ms=6, label="paper")
+        ax.scatter(x, ref.to_numpy(), label="paper", **PAPER_MARK)
     ax.set_xticks(x, [str(t) for t in table.index], rotation=0, fontsize=7, family="monospace")
     n = int(table["episodes"].median())
     ax.set(ylabel="success (%)", ylim=(0, 105),
@@ -808,8 +810,9 @@ def plot_relabellings(table: pd.DataFrame, ax=None, paper: bool = True):
     return ax
 
 
-OUTCOME_COLORS = {"success": "#55a868", "recoverable failure": "#ccb974",
-                  "manipulation failure": "#c44e52", "wrong move": "#8172b2"}
+# Okabe-Ito colours (osil.plotting.OKABE_ITO), told apart with colour-vision deficiencies
+OUTCOME_COLORS = {"success": "#009E73", "recoverable failure": "#F0E442",
+                  "manipulation failure": "#D55E00", "wrong move": "#CC79A7"}
 
 
 def plot_breakdown(evals: pd.DataFrame, methods: Sequence[str], axes=None, paper: bool = True):
