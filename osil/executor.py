@@ -321,8 +321,19 @@ def ray_init(workers: int | None = None, address: str | None = None) -> None:
         ray.init(address=address, **kwargs)
     else:
         # a local Ray: a small object store (policies and demonstrations are megabytes)
-        ray.init(num_cpus=workers or os.cpu_count(), object_store_memory=LOCAL_OBJECT_STORE,
-                 **kwargs)
+        try:
+            ray.init(num_cpus=workers or os.cpu_count(), object_store_memory=LOCAL_OBJECT_STORE,
+                     **kwargs)
+        except Exception as exc:
+            ray.shutdown()  # what started of it
+            # Ray's raylet gives its agents a fixed 15 s to start (ray-project/ray#65983): on a
+            # machine whose cores are busy they can miss it, and Ray's own error says little
+            raise RuntimeError(
+                f"a local Ray did not start ({type(exc).__name__}: {exc}). On a busy machine "
+                "Ray's agents can miss its fixed 15-s start-up deadline (see the raylet.out "
+                "log under /tmp/ray/session_latest/logs): retry when fewer processes compete "
+                "for the cores, point OSIL_RAY_ADDRESS at a running Ray, or use the local pool "
+                f"({ENV_BACKEND}=local).") from exc
 
 
 def ray_shutdown() -> None:

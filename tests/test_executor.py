@@ -265,8 +265,9 @@ def _compare(runs: dict, key_ref) -> None:
 def test_evaluation_and_dagger_rollouts_are_the_same_on_ray_and_the_local_pool(
         ray_local, tmp_path):
     """An evaluation whose episodes end in different ways, and DAgger rollouts (recorded
-    trajectories, expert mixing), with 1 and 2 workers on each backend; then the same with a
-    Ray worker killed mid-job (the task is retried; nothing is lost or duplicated)."""
+    trajectories, expert mixing), with 1 and 2 workers on each backend (1 worker runs in the
+    calling process on either); then the same with a Ray worker killed mid-job (the task is
+    retried; nothing is lost or duplicated)."""
     learned, demos = _trained_spec()
     eps = EV.make_episodes(demos, 3, seed=3)
     # an evaluation (the noisy demonstrator: timeouts and manipulation failures), then DAgger
@@ -298,13 +299,14 @@ def test_evaluation_and_dagger_rollouts_are_the_same_on_ray_and_the_local_pool(
 @pytest.mark.slow
 def test_collection_is_the_same_on_ray_and_the_local_pool(ray_local, tmp_path, monkeypatch):
     """Demonstration collection (ci shards of the real stacking world) on the local pool with
-    1 and 2 workers and on Ray with 2: the same file, demonstration by demonstration."""
+    1 and 2 workers and on Ray with 1 and 2 (collection goes through Ray whatever ``workers``
+    says): the same file, demonstration by demonstration."""
     import dataclasses
 
     cfg = dataclasses.replace(load_config("stacking_data", "ci"), demos_per_task=2,
                               test_demos_per_task=1, demos_per_shard=1)
     files = {}
-    for backend, workers in (("local", 1), ("local", 2), ("ray", 2)):
+    for backend, workers in (("local", 1), ("local", 2), ("ray", 1), ("ray", 2)):
         monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / f"{backend}{workers}"))
         E.configure(backend)
         try:
@@ -332,6 +334,20 @@ def test_ray_puts_shared_inputs_once_per_call(ray_local, monkeypatch):
     out = E.run_jobs(_scaled, [{"x": x} for x in range(6)], 2, progress=False,
                      shared={"factor": np.ones(10)[0] * 2}, backend_name="ray")
     assert out == [0, 2, 4, 6, 8, 10] and len(puts) == 1
+
+
+def test_a_local_ray_that_does_not_start_says_what_to_do(monkeypatch):
+    ray = pytest.importorskip("ray")
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+
+    def timed_out(**kw):
+        raise Exception("The current node timed out during startup.")
+
+    monkeypatch.setattr(ray, "init", timed_out)
+    monkeypatch.setattr(ray, "shutdown", lambda: None)
+    monkeypatch.delenv(E.ENV_ADDRESS, raising=False)
+    with pytest.raises(RuntimeError, match="a local Ray did not start .*OSIL_EXECUTOR=local"):
+        E.ray_init(workers=2)
 
 
 def test_a_failing_job_raises_its_error_under_ray(ray_local):
