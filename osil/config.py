@@ -560,7 +560,8 @@ class StackingConfig:
     train_workers: int = 1
     """Processes training methods side by side (methods that share a BC pre-training stay in
     one); each trains on ``torch_threads`` threads and evaluates with
-    ``max(1, eval_workers // train_workers)`` workers. 1: everything in this process."""
+    ``max(1, eval_workers // processes)`` workers (fewer processes than this when there are
+    fewer training runs). 1: everything in this process."""
     batch_envs: int = 16
     """Environments stepped in lockstep per worker (one network forward per step)."""
     torch_threads: int = 1

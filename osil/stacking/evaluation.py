@@ -179,7 +179,7 @@ def run_lockstep(
     # Episodes start grouped by block count (rows still come back in episode order), and a
     # finished environment waits for the next episode with as many blocks, whatever its layout
     # (``StackingTask.set_layout``): building one costs ~0.2 s, and an evaluation over 36
-    # layouts at 16 lockstep slots built 557 when environments served one layout (now 112). An
+    # layouts at 16 lockstep slots builds 112 (557 if each environment served one layout). An
     # environment no episode left can use is closed, not pooled (~500 kept environments held
     # 10-13 GB), so about two block counts' worth are alive at a time.
     pending = sorted(range(len(episodes)), key=lambda e: (_num_blocks(episodes[e]), e))[::-1]
