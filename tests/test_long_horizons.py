@@ -347,3 +347,29 @@ def test_a_source_edited_after_import_is_refused_not_keyed(tmp_path):
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
                          cwd=tmp_path)
     assert out.stdout.strip() == "refused: True", out.stderr
+
+
+@pytest.mark.slow
+def test_the_budget_curves_are_the_same_trained_in_worker_processes(monkeypatch, tmp_path):
+    """train_all with 2 workers trains on the executor's pool (not this process) and gives the
+    curves and results of training here."""
+    from osil import executor as EX
+    from osil.config import load_config
+
+    cfg = load_config("particle_budget", "ci")
+    runs, real = {}, EX.run_jobs
+    for workers in (1, 2):
+        monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / f"w{workers}"))
+        calls = []
+        monkeypatch.setattr(EX, "run_jobs",
+                            lambda *a, calls=calls, **kw: calls.append(a[2]) or real(*a, **kw))
+        runs[workers] = PB.train_all(cfg, workers=workers, progress=False)
+        assert calls == ([] if workers == 1 else [2])
+    (r1, h1), (r2, h2) = runs[1], runs[2]
+    timing = [c for c in r1.columns if "seconds" in c]
+    pd.testing.assert_frame_equal(r1.drop(columns=timing), r2.drop(columns=timing))
+    assert sorted(h1) == sorted(h2)
+    for k in h1:
+        h = [c for c in h1[k].columns if "seconds" in c or c == "time"]
+        pd.testing.assert_frame_equal(h1[k].drop(columns=h), h2[k].drop(columns=h))
+    EX.close_worker_pools()

@@ -17,7 +17,6 @@ every curve point) against the paper's Tables 1-2:
 
 from __future__ import annotations
 
-import multiprocessing as mp
 from collections.abc import Mapping
 
 import pandas as pd
@@ -54,10 +53,13 @@ def train_all(cfg: ParticleConfig, workers: int = 1, progress: bool = True
     if workers > 1 and len(jobs) > 1:
         for n in cfg.landmarks:
             E.get_datasets(cfg, n)
-        with mp.get_context("spawn").Pool(min(workers, len(jobs))) as pool:
-            for arch, n in pool.imap_unordered(_train_one, jobs):
-                if progress:
-                    print(f"trained {arch} N={n}", flush=True)
+        # the executor's pool (or Ray): workers that leave interrupts to this process and do
+        # not import a calling script
+        from osil.executor import run_jobs
+
+        run_jobs(_train_one, jobs, min(workers, len(jobs)), progress=False,
+                 on_done=(lambda r: print(f"trained {r[0]} N={r[1]}", flush=True))
+                 if progress else None)
     return E.run(cfg, progress=progress)
 
 
