@@ -46,6 +46,7 @@ import threading
 from collections.abc import Callable, Sequence
 from multiprocessing import context as mp_context
 from multiprocessing import popen_spawn_posix, spawn
+from multiprocessing import util as mp_util
 from typing import Any
 
 BACKENDS = ("local", "ray")
@@ -263,6 +264,10 @@ def close_worker_pools() -> None:
 
 
 atexit.register(close_worker_pools)
+# A multiprocessing child (notebook 03's training processes) runs no atexit handlers, and on its
+# way out it joins its non-daemon children, this pool's workers, before the executor would tell
+# them to stop: it would wait for them forever. Its exit runs these finalizers before the join.
+mp_util.Finalize(None, close_worker_pools, exitpriority=100)
 
 
 def _run_local(fn, jobs, workers, progress, shared, desc, on_done) -> list:

@@ -163,6 +163,30 @@ def test_processes_of_the_spawn_context_do_not_run_a_script_again(tmp_path):
     assert done.stdout.count("script ran") == 1 and "exit code 0" in done.stdout
 
 
+def _pool_then_return() -> None:
+    """A child process's work: a call on the local pool, whose workers stay up afterwards."""
+    E.run_jobs(_pid_and_square, [{"x": 1}, {"x": 2}], 2, progress=False)
+
+
+def test_a_child_process_that_used_the_pool_exits(tmp_path):
+    """What notebook 03's training processes do. A multiprocessing child runs no atexit
+    handlers and joins its non-daemon children (the pool's workers) on its way out: unless the
+    pool is stopped first, it waits for them forever."""
+    done = _run_script(tmp_path, """
+        from osil.executor import spawn_context
+        import test_executor
+
+        p = spawn_context().Process(target=test_executor._pool_then_return)
+        p.start()
+        p.join(120)  # seconds: it exits in ~20 s on 2 cores; a hang never does
+        print("alive", p.is_alive(), "exit code", p.exitcode)
+        if p.is_alive():
+            p.kill()  # its workers die with it
+    """, timeout=240)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "alive False exit code 0" in done.stdout, done.stdout + done.stderr[-2000:]
+
+
 def test_a_script_job_function_without_a_guard_is_refused_at_once(tmp_path):
     done = _run_script(tmp_path, """
         from osil.executor import run_jobs
