@@ -36,7 +36,6 @@ Progress bars (tqdm) count finished jobs on either backend.
 from __future__ import annotations
 
 import ast
-import atexit
 import contextlib
 import multiprocessing as mp
 import os
@@ -263,10 +262,10 @@ def close_worker_pools() -> None:
         _stop(pool)
 
 
-atexit.register(close_worker_pools)
-# A multiprocessing child (notebook 03's training processes) runs no atexit handlers, and on its
-# way out it joins its non-daemon children, this pool's workers, before the executor would tell
-# them to stop: it would wait for them forever. Its exit runs these finalizers before the join.
+# A multiprocessing finalizer rather than atexit: a multiprocessing child (notebook 03's training
+# processes) runs no atexit handlers, and on its way out it joins its non-daemon children, this
+# pool's workers, which would wait forever for the executor to stop them. Its exit, and the main
+# process's (multiprocessing registers that with atexit), run this before any join.
 mp_util.Finalize(None, close_worker_pools, exitpriority=100)
 
 
