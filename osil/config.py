@@ -540,6 +540,16 @@ class StackingConfig:
     tasks, two per task and stage would be 1 150 episodes a point)."""
     ensemble: int = 10
     """K downsampled copies of the demonstration whose predictions are averaged (full)."""
+    eval_steps_per_stage: int | None = None
+    """Time limit of a learned or scripted policy's episodes, in control steps per stage: a full
+    episode of ``S`` stages (from stage ``k``) gets ``eval_steps_per_stage * (S - k)``, a
+    one-stage episode this many. Every evaluation, DAgger rollout and stage-wise point uses it;
+    demonstration collection keeps the environment's own limit. None: that limit
+    (``osil.stacking.task.STEPS_PER_STAGE``, 120). The paper gives none. ``small`` uses 90:
+    in its 120-step evaluation the learned policies' successful episodes took a median 45 and
+    at most 108 steps a stage (99th percentile <= 75), the scripted demonstrator's at most 73,
+    and 90 would have turned 1 of 817 learned successes into a time-out while cutting 23% of
+    the learned policies' steps (most of them are in episodes that time out)."""
     eval_episodes_per_task: int = 10
     """Evaluation episodes per task, each conditioned on a different held-out demonstration
     (cycled when the task has fewer; the paper: 100)."""
@@ -612,6 +622,7 @@ class StackingConfig:
                      "round_eval_min_episodes_per_cell"):
             _int(self, name, 0)
         _optional_int(self, "round_eval_episodes_per_task", 1, "eval_episodes_per_task")
+        _optional_int(self, "eval_steps_per_stage", 1, "the environment's STEPS_PER_STAGE")
         for name in ("eval_workers", "train_workers", "batch_envs", "torch_threads"):
             _int(self, name, 1)
         _choice(self, "grip_loss", ("l2", "logistic"))
@@ -633,16 +644,19 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
     # - evaluation is most of the budget: >= 100 episodes per (split, stage count) cell, and
     #   the DAgger round before the last is not evaluated (eval_dagger_rounds).
-    # - eval_workers 4 with train_workers 2: each training process evaluates with 2 workers,
-    #   so the process that finishes last uses both cores, not one (speed only, in no key).
+    # - eval_workers 2 with train_workers 2: each training process evaluates in-process; 4
+    #   (two workers each) was measured slower on 2 cores, its extra processes taking CPU from
+    #   the training on the critical path (speed only, in no key; docs/long_horizons.md).
     # - stage-wise points: 20 one-stage episodes per stage index, not per task and stage.
+    # - eval_steps_per_stage 90: episodes that time out are most of the evaluation's steps,
+    #   and successes take <= 75 steps a stage in 99 of 100 (the field's docstring).
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
         eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
-        train_workers=2, eval_workers=4, dropout_p=0.8, max_frames_per_stage=8,
-        batch_grouping="stages", ema_decay=0.999,
+        train_workers=2, eval_workers=2, dropout_p=0.8, max_frames_per_stage=8,
+        batch_grouping="stages", ema_decay=0.999, eval_steps_per_stage=90,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,

@@ -129,6 +129,8 @@ BAD = [
     ("stacking", "ensemble", 0, V),
     ("stacking", "eval_episodes_per_task", 0, V),
     ("stacking", "round_eval_episodes_per_task", 0, V),
+    ("stacking", "eval_steps_per_stage", 0, V),
+    ("stacking", "eval_steps_per_stage", 2.5, T),
     ("stacking", "eval_workers", 0, V),
     ("stacking", "train_workers", 0, V),
     ("stacking", "batch_envs", 0, V),

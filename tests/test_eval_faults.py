@@ -66,7 +66,8 @@ def test_an_evaluation_killed_midway_resumes_to_the_same_numbers(tmp_path, monke
     data = X.load_data(cfg, progress=False)
     cached = X.evaluate_demo(cfg, data, progress=False)  # read back from the rerun's file
     fresh = EV.evaluate(EV.ScriptedSpec(data.data_config.noise_std), data.heldout, 6,
-                        seed_for(cfg.seed, "evaluation"), data.split_of, batch_envs=5)
+                        seed_for(cfg.seed, "evaluation"), data.split_of, batch_envs=5,
+                        steps_per_stage=cfg.eval_steps_per_stage)
     cols = ["task", "episode", "seed", "outcome", "success", "steps", "stages_completed"]
     assert len(cached) == total
     pd.testing.assert_frame_equal(cached[cols].reset_index(drop=True),

@@ -197,6 +197,55 @@ def test_small_trains_on_every_stage_count_with_the_levers_on():
 
 # ------------------------------------------------------------------------------ evaluation cells
 
+def _zero_episodes(layout: str, n: int, **kw) -> list[dict]:
+    """``n`` episode specs of ``layout`` for a policy that reads no demonstration."""
+    from osil.stacking.layouts import Layout
+
+    return EV.make_episodes({task_name(Layout.parse(layout)): [None]}, n, seed=0, **kw)
+
+
+def test_the_time_limit_travels_with_each_episode_through_a_pooled_environment():
+    """A do-nothing policy times out at exactly its episode's limit, whatever limit the
+    environment (reused: one slot, one block count) had in the episode before, and a limit above
+    the environment's own default is not cut short by the environment's termination."""
+    from osil.stacking.outcomes import Outcome
+    from osil.stacking.task import STEPS_PER_STAGE
+
+    limits = [7, 13, STEPS_PER_STAGE + 5, 7]
+    eps = [_zero_episodes("ab", 1, steps_per_stage=k)[0] for k in limits]
+    rows, _ = EV.run_lockstep(EV.ZeroSpec().actor(eps), eps, batch_envs=1)
+    assert [r["steps"] for r in rows] == limits
+    assert [r["steps_per_stage"] for r in rows] == limits
+    assert {r["outcome"] for r in rows} == {Outcome.RECOVERABLE.value}
+    # a full episode gets the limit per stage left; a one-stage episode one stage's
+    full = _zero_episodes("abc", 1, steps_per_stage=9)  # 2 stages from stage 0
+    one = _zero_episodes("abc", 1, steps_per_stage=9, start_stages=1, one_stage=True)
+    rows, _ = EV.run_lockstep(EV.ZeroSpec().actor(full + one), full + one, batch_envs=1)
+    assert [r["steps"] for r in rows] == [18, 9]
+    # no limit given: the environment's
+    assert _zero_episodes("ab", 1)[0]["steps_per_stage"] == STEPS_PER_STAGE
+    with pytest.raises(ValueError, match="steps_per_stage must be >= 1"):
+        _zero_episodes("ab", 1, steps_per_stage=0)
+
+
+def test_the_policies_time_limit_is_in_the_key_and_the_price():
+    """``eval_steps_per_stage`` keys the run (it changes rollouts, stage-wise points and
+    evaluations) and bounds the priced steps of every episode phase."""
+    import dataclasses
+
+    from osil.stacking import experiment as X
+
+    cfg = load_config("stacking", "small")
+    assert cfg.eval_steps_per_stage == 90
+    longer = dataclasses.replace(cfg, eval_steps_per_stage=120)
+    assert X.run_key(cfg) != X.run_key(longer)
+    w = {c.eval_steps_per_stage: X.workload(c).dropna(subset=["max_steps"])
+         for c in (cfg, longer)}
+    assert (w[90]["count"].values == w[120]["count"].values).all()
+    np.testing.assert_array_equal(w[90]["max_steps"].to_numpy() * 120,
+                                  w[120]["max_steps"].to_numpy() * 90)
+
+
 def test_every_cell_gets_at_least_its_episodes():
     ts = task_set()
     split_of = {task_name(lay): "train" for lay in ts["train"]}

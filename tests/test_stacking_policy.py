@@ -455,6 +455,12 @@ def _check_workload(cfg, res):
     training run, which methods get earlier-round evaluations and how many episodes."""
     w = X.workload(cfg).set_index(["phase", "item", "unit"])
     ev = res.evaluations
+    # every episode ran under the config's time limit (evaluations and DAgger rollouts)
+    sps = cfg.eval_steps_per_stage
+    rollouts = pd.concat([d for tr in res.trained.values() for d in tr.dagger_rows])
+    for rows in (ev, rollouts):
+        assert (rows["steps_per_stage"] == sps).all()
+        assert (rows["steps"] <= sps * (rows["stages"] - rows["start_stage"])).all()
     for m, g in ev.groupby("method"):
         assert len(g) == w.loc[("evaluation", m, "episodes"), "count"], m
         assert g["steps"].sum() <= w.loc[("evaluation", m, "episodes"), "max_steps"], m
@@ -643,7 +649,7 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     spec = EV.NetSpec.from_net(one, cfg.ensemble, X.seed_for(cfg.seed, "final_state", "ensemble"))
     assert X.evaluation_path(cfg, "final_state", spec, 1).exists()  # of round 1's own weights
     again = EV.evaluate(spec, data.heldout, 1, X.seed_for(cfg.seed, "evaluation"), data.split_of,
-                        batch_envs=3)
+                        batch_envs=3, steps_per_stage=cfg.eval_steps_per_stage)
     pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
                                   again[cols].reset_index(drop=True))
     # the rounds between get round_eval_episodes_per_task episodes per task, the last round

@@ -93,6 +93,7 @@ def collect_rollouts(
     labeller=None,
     expert_beta: float = 0.0,
     parts_dir=None,
+    steps_per_stage: int | None = None,
 ) -> tuple[dict[str, list[StoredDemo]], list[dict]]:
     """Roll ``net`` out (greedy, ``copies`` ensemble) on the tasks of ``demos``, conditioned on
     those demonstrations; return the labelled rollouts per task and the episode rows (without
@@ -100,9 +101,10 @@ def collect_rollouts(
     ``labeller``: ``DemoParams`` of the labelling demonstrator (default ``LABELLER_PARAMS``).
     ``expert_beta``: probability that a rollout step executes the labeller's action instead of
     the policy's (the mixture policy of DAgger; 0: the policy alone). ``parts_dir``: save the
-    rollouts in parts there and resume from them (``evaluation.run_episodes_in_parts``)."""
+    rollouts in parts there and resume from them (``evaluation.run_episodes_in_parts``).
+    ``steps_per_stage``: the rollouts' time limit per stage (``evaluation.make_episodes``)."""
     eps = make_episodes(demos, episodes_per_task, seed, start_stages=start_stages,
-                        one_stage=start_stages == "all")
+                        one_stage=start_stages == "all", steps_per_stage=steps_per_stage)
     spec = NetSpec.from_net(net, copies, seed)
     rows, _ = run_episodes_in_parts(spec, eps, parts_dir, workers=workers,
                                     batch_envs=batch_envs, record=True, labeller=labeller,

@@ -24,6 +24,12 @@
   of stage ``k`` (``start_stage=k``: the first ``k`` stackings done) and runs for at most one
   stage (``steps_per_stage`` steps); success = stage ``k+1`` completed. :class:`StagewiseCallback`
   runs it during training for the learning curves.
+* Time limit: an episode spec carries ``steps_per_stage`` (:func:`make_episodes`; default the
+  environment's ``STEPS_PER_STAGE``): a full episode from stage ``k`` of an ``S``-stage task
+  runs at most ``steps_per_stage * (S - k)`` control steps, a one-stage episode
+  ``steps_per_stage``. The runner sets it on the environment before each reset, so a pooled
+  environment never keeps another episode's limit and the environment's own termination agrees
+  with the runner's (``StackingConfig.eval_steps_per_stage``; docs/methods.md).
 """
 
 from __future__ import annotations
@@ -150,6 +156,15 @@ def _new_env(layout: str, seed: int, start_stage: int):
     return load(layout, seed=seed, start_stage=start_stage)
 
 
+def _set_time_limit(env, ep: Mapping) -> None:
+    """Give ``env`` the episode's ``steps_per_stage`` (the environment's own default when the
+    spec has none) before its reset: the task reads it when the episode starts."""
+    from osil.stacking.task import STEPS_PER_STAGE
+
+    sps = ep.get("steps_per_stage")
+    env.task.steps_per_stage = STEPS_PER_STAGE if sps is None else int(sps)
+
+
 def _num_blocks(ep: dict) -> int:
     return int(ep["blocks"]) if "blocks" in ep else Layout.parse(ep["layout"]).num_blocks
 
@@ -211,6 +226,7 @@ def run_lockstep(
             while pool:
                 _close(pool.pop())
         env.task.set_start_stage(k)
+        _set_time_limit(env, ep)
         ts = env.reset()
         task = env.task
         limit = task.steps_per_stage if ep.get("one_stage") else task.time_limit_steps
@@ -382,10 +398,18 @@ def make_episodes(
     split_of: Mapping[str, str] | None = None,
     start_stages: str | int = 0,
     one_stage: bool = False,
+    steps_per_stage: int | None = None,
 ) -> list[dict]:
     """Episode specs: per task ``episodes_per_task`` configurations (an int, or one count per
     task), episode ``e`` conditioned on demonstration ``e mod n``. ``start_stages="all"``: one
-    set per stage start ``k``. An episode's seed depends on its task, ``e`` and ``k`` only."""
+    set per stage start ``k``. An episode's seed depends on its task, ``e`` and ``k`` only.
+    ``steps_per_stage``: the time limit per stage of every episode (an int >= 1; None: the
+    environment's ``STEPS_PER_STAGE``), kept in the spec and so in its result row."""
+    from osil.stacking.task import STEPS_PER_STAGE
+    from osil.validate import check_int
+
+    sps = STEPS_PER_STAGE if steps_per_stage is None else check_int(
+        "steps_per_stage", steps_per_stage, min=1)
     out = []
     for task in sorted(demos):
         lay = layout_of(task)
@@ -401,6 +425,7 @@ def make_episodes(
                     "episode": e, "demo": d, "demo_slot": e % len(demos[task]),
                     "seed": seed_for(seed, task, e, k), "start_stage": k,
                     "stage": k + 1, "one_stage": bool(one_stage),
+                    "steps_per_stage": sps,
                 })
     return out
 
@@ -416,8 +441,8 @@ def episodes_per_cell(tasks: Sequence[str], per_task: int, min_per_cell: int,
     return {t: max(per_task, -(-min_per_cell // size[c])) for t, c in sorted(cell_of.items())}
 
 
-def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int, seed: int
-                       ) -> list[dict]:
+def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int, seed: int,
+                       steps_per_stage: int | None = None) -> list[dict]:
     """One-stage episode specs: for each stage index ``k+1``, ``per_stage`` episodes spread
     round-robin over the tasks (sorted) that have that stage; the ``j``-th episode of a task at
     that stage is :func:`make_episodes`'s episode ``j`` (same seed and demonstration)."""
@@ -431,7 +456,8 @@ def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int
             key = (tasks[i % len(tasks)], k)
             counts[key] = counts.get(key, 0) + 1
     out = []
-    for ep in make_episodes(demos, per_stage, seed, start_stages="all", one_stage=True):
+    for ep in make_episodes(demos, per_stage, seed, start_stages="all", one_stage=True,
+                            steps_per_stage=steps_per_stage):
         if ep["episode"] < counts.get((ep["task"], ep["start_stage"]), 0):
             out.append(ep)
     return out
@@ -441,12 +467,15 @@ def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]],
              episodes_per_task: int | Mapping[str, int], seed: int,
              split_of: Mapping[str, str] | None = None, *, workers: int = 1,
              batch_envs: int = 16, progress: bool = False,
-             parts_dir: str | Path | None = None) -> pd.DataFrame:
+             parts_dir: str | Path | None = None,
+             steps_per_stage: int | None = None) -> pd.DataFrame:
     """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...);
     ``episodes_per_task``: an int or one count per task (:func:`episodes_per_cell`).
     ``parts_dir``: save the episodes in parts there as they finish and resume from them
-    (:func:`run_episodes_in_parts`)."""
-    eps = make_episodes(demos, episodes_per_task, seed, split_of)
+    (:func:`run_episodes_in_parts`). ``steps_per_stage``: the time limit
+    (:func:`make_episodes`)."""
+    eps = make_episodes(demos, episodes_per_task, seed, split_of,
+                        steps_per_stage=steps_per_stage)
     rows, stats = run_episodes_in_parts(spec, eps, parts_dir, workers=workers,
                                         batch_envs=batch_envs, progress=progress)
     df = pd.DataFrame(rows)
@@ -457,15 +486,17 @@ def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]],
 def evaluate_stagewise(spec, demos: Mapping[str, Sequence[StoredDemo]],
                        episodes_per_stage: int, seed: int, *, workers: int = 1,
                        batch_envs: int = 16, max_stage: int | None = None,
-                       record: bool = False, per_stage: int | None = None) -> pd.DataFrame:
+                       record: bool = False, per_stage: int | None = None,
+                       steps_per_stage: int | None = None) -> pd.DataFrame:
     """Appendix B.5: for every task and stage ``k+1`` (``k`` stackings pre-built), run one stage
-    from ``episodes_per_stage`` configurations; ``success`` = that stage completed.
-    ``per_stage``: instead, that many episodes per stage index spread over the tasks
-    (:func:`stagewise_episodes`)."""
+    (at most ``steps_per_stage`` steps, :func:`make_episodes`) from ``episodes_per_stage``
+    configurations; ``success`` = that stage completed. ``per_stage``: instead, that many
+    episodes per stage index spread over the tasks (:func:`stagewise_episodes`)."""
     if per_stage:
-        eps = stagewise_episodes(demos, per_stage, seed)
+        eps = stagewise_episodes(demos, per_stage, seed, steps_per_stage)
     else:
-        eps = make_episodes(demos, episodes_per_stage, seed, start_stages="all", one_stage=True)
+        eps = make_episodes(demos, episodes_per_stage, seed, start_stages="all", one_stage=True,
+                            steps_per_stage=steps_per_stage)
     if max_stage is not None:
         eps = [e for e in eps if e["stage"] <= max_stage]
     rows, stats = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=record)
@@ -504,10 +535,11 @@ class StagewiseCallback(Callback):
     def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], every: int,
                  episodes_per_stage: int, seed: int, *, copies: int = 10, workers: int = 1,
                  batch_envs: int = 16, max_stage: int | None = None,
-                 per_stage: int | None = None):
+                 per_stage: int | None = None, steps_per_stage: int | None = None):
         self.demos, self.every, self.episodes = demos, max(1, every), episodes_per_stage
         self.seed, self.copies, self.workers = seed, copies, workers
         self.batch_envs, self.max_stage, self.per_stage = batch_envs, max_stage, per_stage
+        self.steps_per_stage = steps_per_stage
 
     def on_epoch_end(self, trainer, row: dict) -> None:
         if row["epoch"] % self.every:
@@ -517,7 +549,8 @@ class StagewiseCallback(Callback):
         df = evaluate_stagewise(spec, self.demos, self.episodes,
                                 seed_for(self.seed, "stagewise", row["epoch"]),
                                 workers=self.workers, batch_envs=self.batch_envs,
-                                max_stage=self.max_stage, per_stage=self.per_stage)
+                                max_stage=self.max_stage, per_stage=self.per_stage,
+                                steps_per_stage=self.steps_per_stage)
         trainer.model.train()
         for stage, g in df.groupby("stage"):
             row[f"stage{stage}_success"] = float(g["success"].mean())

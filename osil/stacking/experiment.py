@@ -70,7 +70,8 @@ _TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p",
                  "max_frames_per_stage", "batch_tasks", "batch_grouping", "pairs_per_demo",
                  "bc_iterations", "dagger_episodes_per_task", "dagger_iterations",
                  "iterations_per_epoch", "stagewise_every_epochs", "stagewise_episodes",
-                 "stagewise_episodes_per_stage", "ensemble", "pos_scale", "robot_scale",
+                 "stagewise_episodes_per_stage", "eval_steps_per_stage", "ensemble",
+                 "pos_scale", "robot_scale",
                  "grip_loss", "grip_switch_weight", "attention_init_scale", "max_stages", "seed")
 
 
@@ -405,7 +406,8 @@ def train_method(
                     policy, data.train, cfg.dagger_episodes_per_task,
                     seed_for(cfg.seed, cond, r), bins=data.data_config.bins,
                     copies=cfg.ensemble, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-                    expert_beta=cfg.dagger_beta ** r, parts_dir=parts)))
+                    expert_beta=cfg.dagger_beta ** r, parts_dir=parts,
+                    steps_per_stage=cfg.eval_steps_per_stage)))
             extra = DG.aggregate(extra, policy_view(new))  # the file keeps every observation
             dagger_rows.append(pd.DataFrame(rows).assign(round=r))
         sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo, extra=extra,
@@ -421,7 +423,8 @@ def train_method(
                 data.train, cfg.stagewise_every_epochs, cfg.stagewise_episodes,
                 seed_for(cfg.seed, cond, "stagewise", r), copies=cfg.ensemble,
                 workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-                per_stage=cfg.stagewise_episodes_per_stage or None))
+                per_stage=cfg.stagewise_episodes_per_stage or None,
+                steps_per_stage=cfg.eval_steps_per_stage))
         common = dict(seed=seed, device=training_device(), meta=model_meta(cfg, method, r),
                       checkpoint_path=path, iterations_per_epoch=cfg.iterations_per_epoch,
                       checkpoint_every=1, callbacks=cbs, ema_decay=cfg.ema_decay)
@@ -506,7 +509,8 @@ def evaluate_method(cfg: StackingConfig, method: str, net: StackingPolicyNet,
     return _cached(evaluation_path(cfg, method, spec, episodes), lambda parts: EV.evaluate(
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-        progress=progress, parts_dir=parts).assign(method=method))
+        progress=progress, parts_dir=parts,
+        steps_per_stage=cfg.eval_steps_per_stage).assign(method=method))
 
 
 def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
@@ -519,7 +523,8 @@ def evaluate_demo(cfg: StackingConfig, data: StackingData, progress: bool = True
                    lambda parts: EV.evaluate(
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-        progress=progress, parts_dir=parts).assign(method="demo"))
+        progress=progress, parts_dir=parts,
+        steps_per_stage=cfg.eval_steps_per_stage).assign(method="demo"))
 
 
 @dataclass

@@ -58,6 +58,7 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     from osil.stacking.dataset import task_name
     from osil.stacking.task import STEPS_PER_STAGE
 
+    sps = cfg.eval_steps_per_stage or STEPS_PER_STAGE  # the policies' time limit per stage
     methods = resolve_methods(cfg, methods or cfg.methods)
     lays = task_layouts(cfg)
     train = lays["train"]
@@ -68,12 +69,12 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     stages_of = {task_name(lay): lay.num_stages for lay in heldout}
 
     def full(n_per_task: int, tasks_stages: int, n_tasks: int) -> tuple:
-        return n_per_task * n_tasks, "episodes", n_per_task * tasks_stages * STEPS_PER_STAGE
+        return n_per_task * n_tasks, "episodes", n_per_task * tasks_stages * sps
 
     def evaluation(per_task: int, per_cell: int) -> tuple:
         counts = EV.episodes_per_cell(sorted(split_of), per_task, per_cell, split_of)
         return (sum(counts.values()), "episodes",
-                sum(n * stages_of[t] for t, n in counts.items()) * STEPS_PER_STAGE)
+                sum(n * stages_of[t] for t, n in counts.items()) * sps)
 
     final = evaluation(cfg.eval_episodes_per_task, cfg.eval_min_episodes_per_cell)
     rows = [("evaluation", "demo", *final)]
@@ -95,7 +96,7 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
                  ("dagger rollouts", stem,
                   *full(rounds * cfg.dagger_episodes_per_task, train_stages, len(train))),
                  ("stage-wise", stem, one_stage, "one-stage episodes",
-                  one_stage * STEPS_PER_STAGE)]
+                  one_stage * sps)]
     count, unit, steps = evaluation(
         cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task,
         cfg.round_eval_min_episodes_per_cell)

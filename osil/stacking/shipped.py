@@ -40,9 +40,11 @@ from osil.stacking import experiment as X
 from osil.stacking.network import StackingPolicyNet
 from osil.train import load_checkpoint
 
-# Evaluation columns kept in the shipped file (everything a table or figure reads).
+# Evaluation columns kept in the shipped file (everything a table or figure reads, and the time
+# limit each episode ran under).
 EVAL_COLUMNS = ("method", "task", "layout", "split", "stages", "blocks", "episode", "demo_slot",
-                "seed", "start_stage", "outcome", "success", "steps", "stages_completed")
+                "seed", "start_stage", "outcome", "success", "steps", "steps_per_stage",
+                "stages_completed")
 
 
 def shipped_dir(scale: str) -> Path:

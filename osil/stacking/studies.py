@@ -232,7 +232,7 @@ def main_episode(cfg: StackingConfig, data: X.StackingData, task: str, episode: 
     # only this episode's demonstration is read (a HeldoutDemos collects no other slot)
     demos = [held[slot] if k == slot else None for k in range(len(held))]
     eps = EV.make_episodes({task: demos}, {task: n}, seed_for(cfg.seed, "evaluation"),
-                           data.split_of)
+                           data.split_of, steps_per_stage=cfg.eval_steps_per_stage)
     return eps[episode]
 
 
@@ -252,13 +252,14 @@ def workload(cfg: StackingConfig, sc, data: X.StackingData,
     not collected yet). The main evaluation's ensemble size is read, not run."""
     from osil.stacking.task import STEPS_PER_STAGE
 
-    steps = {t: STEPS_PER_STAGE * layout_of(t).num_stages for t in data.heldout}
+    sps = cfg.eval_steps_per_stage or STEPS_PER_STAGE  # the policies' time limit per stage
+    steps = {t: sps * layout_of(t).num_stages for t in data.heldout}
     per = ensemble_episodes(cfg, data, sc.ensemble_min_episodes_per_cell)
     sweep_eps = sum(per.values())
     sweep_steps = sum(n * steps[t] for t, n in per.items())
     sizes = [k for k in sc.ensemble_sizes if k != cfg.ensemble]
     lays = relabellings(sc.relabel_layout)
-    rl = STEPS_PER_STAGE * Layout.parse(sc.relabel_layout).num_stages
+    rl = sps * Layout.parse(sc.relabel_layout).num_stages
     rows = []
     if first:
         missing = {t: int(n) for t, n in first.items() if isinstance(data.heldout.get(t),
@@ -328,7 +329,8 @@ def ensemble_sweep(cfg: StackingConfig, data: X.StackingData, method: str = "dag
                              lambda parts, spec=spec: EV.evaluate(
                 spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
                 data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-                progress=progress, parts_dir=parts).assign(method=method))
+                progress=progress, parts_dir=parts,
+                steps_per_stage=cfg.eval_steps_per_stage).assign(method=method))
         out.append(rows.assign(copies=int(k)))
     return pd.concat(out, ignore_index=True)
 
@@ -446,7 +448,7 @@ def evaluate_relabellings(cfg: StackingConfig, demos: Mapping[str, Sequence[Stor
     return X._cached(path, lambda parts: EV.evaluate(
         spec, demos, int(episodes_per_task), seed_for(cfg.seed, "relabel evaluation"),
         split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs, progress=progress,
-        parts_dir=parts).assign(method=method))
+        parts_dir=parts, steps_per_stage=cfg.eval_steps_per_stage).assign(method=method))
 
 
 def relabelling_table(rows: pd.DataFrame) -> pd.DataFrame:
@@ -563,6 +565,7 @@ def watch_episode(spec: EV.NetSpec, episode: Mapping, render: bool = False,
     k = int(episode.get("start_stage", 0))
     env = EV._new_env(episode["layout"], ep_seed % (2**32), k)
     env.task.set_start_stage(k)
+    EV._set_time_limit(env, episode)
     ts = env.reset()
     task = env.task
     one = bool(episode.get("one_stage"))
