@@ -27,10 +27,10 @@ def main() -> None:
     import numpy as np
 
     from osil import executor as E
-    from osil.stacking import evaluation as EV
-    from osil.stacking.dataset import episode_to_demo
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import episode_to_demo
+    from osil.stacking.learning import evaluation as EV
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     demos = {}
     for layout in ("ab cd", "abc d"):

@@ -25,8 +25,8 @@ Steps, each printed as PASS / FAIL (exit status 1 if any fails):
    same network and batch;
 5. the device-trained policy, its state dict moved to the CPU, acts as on the device (the
    discrete head's logits within float rounding), then evaluates on CPU evaluation workers
-   (``osil.stacking.evaluation``, ``--eval-episodes`` episodes of the ``ci`` data's held-out
-   demonstrations, 2 workers; the ``ci`` data is collected into the cache if missing).
+   (``osil.stacking.learning.evaluation``, ``--eval-episodes`` episodes of the ``ci`` data's
+   held-out demonstrations, 2 workers; the ``ci`` data is collected into the cache if missing).
 
 Without CUDA it exits with status 2 unless ``--device cpu --quick`` is given.
 """
@@ -50,6 +50,8 @@ import torch  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from training_ddp import synthetic_demos  # noqa: E402
 
+from osil.stacking.learning import experiment
+
 RESULTS: list[tuple[str, bool, str]] = []
 
 
@@ -60,19 +62,21 @@ def report(name: str, ok: bool, detail: str = "") -> None:
 
 def make_trainer(cfg, demos, device, path=None, distributed=False, iters_per_epoch=10):
     from osil.distributed import DistributedTrainer
-    from osil.stacking import experiment as X
-    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning import sharding
+    from osil.stacking.learning.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning.runs import Run
     from osil.train import Trainer
 
     torch.manual_seed(0)
-    net = build_net(X.net_config(cfg, "bc"), demos, 0, cfg.batch_tasks, cfg.pairs_per_demo)
+    net = build_net(Run.of(cfg).net_config("bc"), demos, 0, cfg.batch_tasks, cfg.pairs_per_demo)
     batch_fn = make_batch_fn(PairSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo,
                                          grouping=cfg.batch_grouping))
     common = dict(seed=1, meta={"architecture": "StackingPolicyNet", "check": "gpu"},
                   checkpoint_path=path, iterations_per_epoch=iters_per_epoch,
                   checkpoint_every=1, ema_decay=0.99, device=device)
     if distributed:
-        return DistributedTrainer(net, batch_fn, X.shard_loss_fn, split_fn=X.split_batch,
+        return DistributedTrainer(net, batch_fn, sharding.shard_loss_fn,
+                                  split_fn=sharding.split_batch,
                                   **common)
     return Trainer(net, batch_fn, loss_fn, **common)
 
@@ -159,12 +163,11 @@ def step_rate(cfg, demos, device: str, iters: int) -> float:
 
 def evaluate_on_cpu(net, device: str, episodes: int) -> None:
     from osil.config import load_config, seed_for
-    from osil.stacking import evaluation as EV
-    from osil.stacking import experiment as X
-    from osil.stacking.policy import LearnedPolicy, collate_obs
+    from osil.stacking.learning import evaluation as EV
+    from osil.stacking.learning.policy import LearnedPolicy, collate_obs
 
     ci = load_config("stacking", "ci")
-    data = X.load_data(ci, progress=False)
+    data = experiment.load_data(ci, progress=False)
     spec = EV.NetSpec.from_net(net, copies=2, seed=0)  # the state dict, moved to the CPU
     assert all(v.device.type == "cpu" for v in spec.state.values())
     cpu_net = spec.build()

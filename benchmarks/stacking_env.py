@@ -37,8 +37,8 @@ import numpy as np
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from osil.stacking import task as task_lib  # noqa: E402
-from osil.stacking.demonstrator import DEFAULT_NOISE_STD, ScriptedPolicy, run_episode  # noqa: E402
+from osil.stacking.world import task as task_lib  # noqa: E402
+from osil.stacking.world.demonstrator import DEFAULT_NOISE_STD, ScriptedPolicy, run_episode  # noqa: E402
 
 LAYOUTS = {2: "ab", 5: "abc de", 10: "abc de fgh ij"}
 
@@ -197,7 +197,7 @@ def success_by_stages(episodes: int, noise: float, stages=range(1, 9), seed: int
     """{stages: Counter of outcome names}, and mean steps, for the scripted demonstrator."""
     from collections import Counter
 
-    from osil.stacking.layouts import task_universe
+    from osil.stacking.world.layouts import task_universe
 
     universe = task_universe()
     out = {}

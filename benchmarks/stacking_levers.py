@@ -31,8 +31,8 @@ SETTINGS = [("none", 0), ("stages", 0), ("stages", 8), ("stages", 5)]
 def _validation_batches(data, cfg, n: int) -> dict:
     """``{stages: [batch]}``: ``n`` batches per number of stages from the held-out
     demonstrations of the training layouts (fixed seed: the same for every setting)."""
-    from osil.stacking.dataset import layout_of
-    from osil.stacking.policy import PairSampler, make_batch_fn
+    from osil.stacking.data.dataset import layout_of
+    from osil.stacking.learning.policy import PairSampler, make_batch_fn
 
     out = {}
     for stages in sorted({layout_of(t).num_stages for t in data.heldout}):
@@ -48,7 +48,7 @@ def _validation_batches(data, cfg, n: int) -> dict:
 
 @torch.no_grad()
 def _loss_by_stages(net, batches: dict) -> dict:
-    from osil.stacking.policy import loss_fn
+    from osil.stacking.learning.policy import loss_fn
 
     net.eval()
     out = {s: float(np.mean([float(loss_fn(net, b)) for b in bs])) for s, bs in batches.items()}
@@ -66,17 +66,18 @@ def main(argv=None):
 
     from osil.config import load_config, seed_for
     from osil.nn import set_torch_threads
-    from osil.stacking import experiment as X
-    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning import experiment
+    from osil.stacking.learning.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning.runs import Run
     from osil.train import Trainer
 
     set_torch_threads(1)
     base = load_config("stacking", args.scale)
-    data = X.load_data(base, progress=False)
+    data = experiment.load_data(base, progress=False)
     rows = []
     for grouping, cap in SETTINGS:
         cfg = dataclasses.replace(base, batch_grouping=grouping, max_frames_per_stage=cap)
-        nc = X.net_config(cfg, "bc")
+        nc = Run.of(cfg).net_config("bc")
         sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo,
                               grouping=grouping)
         seed = seed_for(cfg.seed, "levers")

@@ -38,7 +38,12 @@ from osil.nn import set_torch_threads
 
 def training_rate(threads: int, iters: int) -> float:
     from osil.nn.weightnorm import data_dependent_init
-    from osil.stacking.network import Demo, Observation, StackingNetConfig, StackingPolicyNet
+    from osil.stacking.learning.network import (
+        Demo,
+        Observation,
+        StackingNetConfig,
+        StackingPolicyNet,
+    )
 
     set_torch_threads(threads)
     torch.manual_seed(0)
@@ -71,9 +76,9 @@ def mixed_length_demos(per_layout: int, layouts_per_stage: int = 2) -> dict:
     import numpy as np
 
     from osil.config import load_config, seed_for
-    from osil.stacking.dataset import episode_to_demo, task_name, task_set
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import episode_to_demo, task_name, task_set
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     noise = load_config("stacking_data", "small").noise_std
     out = {}
@@ -101,15 +106,15 @@ def mixed_length_rate(demos: dict, grouping: str, max_per_stage: int, iters: int
 
     from osil.config import load_config
     from osil.nn.weightnorm import data_dependent_init
-    from osil.stacking import experiment as X
-    from osil.stacking.network import StackingPolicyNet
-    from osil.stacking.policy import PairSampler, loss_fn, make_batch_fn
+    from osil.stacking.learning.network import StackingPolicyNet
+    from osil.stacking.learning.policy import PairSampler, loss_fn, make_batch_fn
+    from osil.stacking.learning.runs import Run
 
     set_torch_threads(1)
     torch.manual_seed(0)
     cfg = dataclasses.replace(load_config("stacking", "small"), batch_grouping=grouping,
                               max_frames_per_stage=max_per_stage)
-    net = StackingPolicyNet(X.net_config(cfg, "bc"))
+    net = StackingPolicyNet(Run.of(cfg).net_config("bc"))
     sampler = PairSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo, grouping=grouping)
     batch_fn = make_batch_fn(sampler)
     rng = np.random.default_rng(0)
@@ -141,9 +146,9 @@ def mixed_length_rate(demos: dict, grouping: str, max_per_stage: int, iters: int
 
 
 def scripted_demos(layout: str, n: int):
-    from osil.stacking.dataset import episode_to_demo
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import episode_to_demo
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     out = []
     for s in range(n):
@@ -154,8 +159,8 @@ def scripted_demos(layout: str, n: int):
 
 
 def acting(demos, reps: int, copies: int = 10, act_dtype=None) -> dict:
-    from osil.stacking.network import StackingNetConfig, StackingPolicyNet
-    from osil.stacking.policy import LearnedPolicy
+    from osil.stacking.learning.network import StackingNetConfig, StackingPolicyNet
+    from osil.stacking.learning.policy import LearnedPolicy
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
@@ -178,8 +183,8 @@ def acting(demos, reps: int, copies: int = 10, act_dtype=None) -> dict:
 
 
 def evaluation_rate(demos, episodes: int, workers: int, head: str = "discrete") -> dict:
-    from osil.stacking import evaluation as EV
-    from osil.stacking.network import StackingNetConfig, StackingPolicyNet
+    from osil.stacking.learning import evaluation as EV
+    from osil.stacking.learning.network import StackingNetConfig, StackingPolicyNet
 
     torch.manual_seed(0)
     net = StackingPolicyNet(StackingNetConfig(D=32, hidden=(128, 128), action_head=head))
@@ -238,7 +243,7 @@ def main(argv=None):
           f"{a64['ms_per_env_step_batched16']:.2f}   ratio 64/32 "
           f"{a64['ms_per_env_step_batched16'] / a32['ms_per_env_step_batched16']:.2f}   "
           f"(alone: {a32['ms_per_action']:.2f} / {a64['ms_per_action']:.2f})")
-    from osil.stacking import policy as P
+    from osil.stacking.learning import policy as P
 
     rates = {}
     default = dict(P.ACT_DTYPE)

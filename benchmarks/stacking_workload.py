@@ -2,7 +2,7 @@
 
     python benchmarks/stacking_workload.py --scale paper   # or small, ci
 
-Counts come from the code: ``osil.stacking.experiment.workload`` (everything notebook 03 runs
+Counts come from the code: ``osil.stacking.reports.workload.workload`` (everything notebook 03 runs
 with no policy cached: training iterations and samples per training run, DAgger rollouts,
 stage-wise points, evaluations) and the data config (notebook 01: demonstrations to collect,
 demonstrator evaluation). Unit costs are measured here, each on one CPU core, on the scale's
@@ -39,11 +39,15 @@ import numpy as np
 import pandas as pd
 import torch
 
+from osil.stacking.learning import experiment
+from osil.stacking.learning.runs import Run
+from osil.stacking.reports import workload
+
 _WARMUP, _TIMED = 1, 3  # training iterations (the first allocates)
 
 
 def _largest_task(cfg):
-    from osil.stacking.experiment import task_layouts
+    from osil.stacking.data.splits import task_layouts
 
     return max(task_layouts(cfg)["train"],
                key=lambda lay: (lay.num_blocks, lay.num_stages, str(lay)))
@@ -52,9 +56,9 @@ def _largest_task(cfg):
 def _noisy_demos(layout, noise_std: float, n: int):
     """``n`` successful demonstrations of ``layout`` with the data's injected noise (as
     collected), the attempts they took and the seconds per control step of the attempts."""
-    from osil.stacking.dataset import episode_to_demo
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import episode_to_demo
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     rng = np.random.default_rng(0)
     env = load(str(layout), seed=rng)
@@ -74,18 +78,18 @@ def training_rate(cfg, method: str, T: int, N: int, stages: int) -> float:
     """Samples/s (1 thread) of ``method``'s network on a batch of ``batch_tasks`` demonstrations
     of ``T`` steps and ``N`` blocks, ``pairs_per_demo`` observations each."""
     from osil.nn import set_torch_threads
-    from osil.stacking import experiment as X
-    from osil.stacking.network import Demo, Observation, StackingPolicyNet
+    from osil.stacking.learning.network import DemoBatch, Observation, StackingPolicyNet
+    from osil.stacking.learning.runs import Run
 
     set_torch_threads(1)
     torch.manual_seed(0)
     B, K = cfg.batch_tasks, cfg.pairs_per_demo
-    demo = Demo(torch.randn(B, T, N, 3) * 0.2, torch.randn(B, T, 2))
+    demo = DemoBatch(torch.randn(B, T, N, 3) * 0.2, torch.randn(B, T, 2))
     obs = Observation(torch.randn(B * K, N, 3) * 0.2, torch.randn(B * K, 2))
     di = torch.arange(B).repeat_interleave(K)
     ends = torch.linspace(T / stages, T, stages).long().sub(1).expand(B, stages)  # (B, S)
     target = torch.rand(B * K, 4) * 2 - 1
-    net = StackingPolicyNet(X.net_config(cfg, method))
+    net = StackingPolicyNet(Run.of(cfg).net_config(method))
     opt = torch.optim.Adamax(net.parameters(), lr=1e-3, foreach=True)
     g = torch.Generator().manual_seed(0)
 
@@ -106,7 +110,7 @@ def training_rate(cfg, method: str, T: int, N: int, stages: int) -> float:
 def _stage_groups(cfg) -> dict[int, tuple[int, float]]:
     """``{stages: (most blocks, share of batches)}`` of the training tasks under
     ``batch_grouping = "stages"`` (a stage count fills a batch in proportion to its tasks)."""
-    from osil.stacking.experiment import task_layouts
+    from osil.stacking.data.splits import task_layouts
 
     train = task_layouts(cfg)["train"]
     out = {}
@@ -123,8 +127,8 @@ def seconds_per_step(cfg, spec, layout, demo, one_stage: bool = True, record: bo
     visited state and the recorded trajectories, as DAgger's rollouts), and seconds per
     environment built (an evaluation builds ``batch_envs`` per block count and worker, then
     reuses them)."""
-    from osil.stacking import evaluation as EV
-    from osil.stacking.dataset import task_name
+    from osil.stacking.data.dataset import task_name
+    from osil.stacking.learning import evaluation as EV
 
     eps = EV.make_episodes({task_name(layout): [demo]}, cfg.batch_envs, seed=0, start_stages=0,
                            one_stage=one_stage)
@@ -136,10 +140,9 @@ def seconds_per_step(cfg, spec, layout, demo, one_stage: bool = True, record: bo
 
 def main(argv=None):
     from osil.config import load_config
-    from osil.stacking import evaluation as EV
-    from osil.stacking import experiment as X
-    from osil.stacking.dataset import layouts_for, task_set
-    from osil.stacking.network import StackingPolicyNet
+    from osil.stacking.data.dataset import layouts_for, task_set
+    from osil.stacking.learning import evaluation as EV
+    from osil.stacking.learning.network import StackingPolicyNet
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--scale", default="small", help="ci, small or paper")
@@ -158,9 +161,9 @@ def main(argv=None):
           f"{len(demos)} noisy demonstrations (noise {dcfg.noise_std}) in {attempts} attempts: "
           f"{min(lengths)}-{T} steps ({per_stage:.0f} per stage); batches padded to {T} steps")
 
-    w = X.workload(cfg)
-    methods = X.resolve_methods(cfg, cfg.methods)
-    stems = {X._stem(cfg, m): m for m in methods}  # one method per training run
+    w = workload.workload(cfg)
+    methods = experiment.resolve_methods(cfg, cfg.methods)
+    stems = {Run.of(cfg).stem(m): m for m in methods}  # one method per training run
     rate, step_s, roll_s = {}, {}, {}
     groups = _stage_groups(cfg) if cfg.batch_grouping == "stages" else None
     for stem, m in stems.items():
@@ -174,7 +177,7 @@ def main(argv=None):
             rate[stem] = 1.0 / sum(share[s] / per[s] for s in per)  # time-weighted mean
             print(f"  {stem:22s} training by stage count (samples/s): " + ", ".join(
                 f"{s}: {per[s]:.0f}" for s in sorted(per)) + f" -> {rate[stem]:.1f} overall")
-        nc = X.net_config(cfg, m)
+        nc = Run.of(cfg).net_config(m)
         net = StackingPolicyNet(nc).eval()
         copies = cfg.ensemble if nc.conditioning == "full" else 1
         spec = EV.NetSpec.from_net(net, copies)
@@ -200,7 +203,7 @@ def main(argv=None):
             return 0.0
         if row.phase == "dagger rollouts":
             return float(row.max_steps) * roll_s[row["item"]]
-        stem = row["item"] if row["item"] in step_s else X._stem(cfg, row["item"])  # a method
+        stem = row["item"] if row["item"] in step_s else Run.of(cfg).stem(row["item"])  # a method
         return float(row.max_steps) * step_s[stem]
 
     w["cpu_hours"] = w.apply(cpu_s, axis=1) / 3600

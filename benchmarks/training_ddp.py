@@ -38,8 +38,8 @@ def synthetic_demos(per_task: int, max_stages: int = 7, layouts_per_stage: int =
     """``{task: [Demo]}``: random demonstrations shaped like the collected ones (the first
     ``layouts_per_stage`` training layouts of every stage count up to ``max_stages``; ``T`` =
     ``steps_per_stage`` x stages, stage ends evenly spaced), holding what the policies read."""
-    from osil.data.hdf5 import Demo
-    from osil.stacking.dataset import task_name, task_set
+    from osil.data.hdf5 import StoredDemo
+    from osil.stacking.data.dataset import task_name, task_set
 
     rng = np.random.default_rng(seed)
     out: dict = {}
@@ -58,7 +58,7 @@ def synthetic_demos(per_task: int, max_stages: int = 7, layouts_per_stage: int =
                 clean = np.concatenate([np.clip(5 * rel[:-1, 0], -1, 1),
                                         np.where(phase < 0.5, 1.0, -1.0)[:, None]],
                                        1).astype(np.float32)
-                demos.append(Demo(
+                demos.append(StoredDemo(
                     obs={"block_rel": rel,
                          "gripper_state": rng.normal(0, 1, (T + 1, 2)).astype(np.float32)},
                     actions=clean,
@@ -70,17 +70,18 @@ def synthetic_demos(per_task: int, max_stages: int = 7, layouts_per_stage: int =
 
 def _setup(cfg, demos, distributed: bool):
     from osil.distributed import DistributedTrainer
-    from osil.stacking import experiment as X
-    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning import sharding
+    from osil.stacking.learning.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning.runs import Run
     from osil.train import Trainer
 
     torch.manual_seed(0)
-    net = build_net(X.net_config(cfg, "bc"), demos, 0, cfg.batch_tasks, cfg.pairs_per_demo)
+    net = build_net(Run.of(cfg).net_config("bc"), demos, 0, cfg.batch_tasks, cfg.pairs_per_demo)
     batch_fn = make_batch_fn(PairSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo,
                                          grouping=cfg.batch_grouping))
     if distributed:
-        return DistributedTrainer(net, batch_fn, X.shard_loss_fn, split_fn=X.split_batch, seed=0,
-                                  device="cpu")
+        return DistributedTrainer(net, batch_fn, sharding.shard_loss_fn,
+                                  split_fn=sharding.split_batch, seed=0, device="cpu")
     return Trainer(net, batch_fn, loss_fn, seed=0, device="cpu")
 
 

@@ -275,8 +275,8 @@ def check_claims(particle: pd.DataFrame | None = None, evals: pd.DataFrame | Non
       ``success`` (rate) and ``episodes`` (notebook 02's ``particle_results_raw``);
     * ``evals``: stacking evaluation rows, one per (method, episode) with ``task``,
       ``episode``, ``start_stage``, ``stages``, ``success``, ``outcome``;
-    * ``ensemble_pairs``: :func:`osil.stacking.studies.ensemble_pairs` against 1 copy;
-    * ``relabelling``: :func:`osil.stacking.studies.relabelling_table`.
+    * ``ensemble_pairs``: :func:`osil.stacking.reports.ensembles.ensemble_pairs` against 1 copy;
+    * ``relabelling``: :func:`osil.stacking.reports.relabelling.relabelling_table`.
 
     A missing input leaves its claims at ``cannot tell``."""
     none = (UNSURE, "not evaluated")

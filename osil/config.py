@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import numbers
 import os
@@ -34,62 +35,55 @@ from osil.validate import check_choice, check_float, check_int, check_seed
 
 SCALES = ("ci", "small", "paper")
 
-# ------------------------------------------------------------------------------ field checks
-# Each config checks every field in its __post_init__, so direct construction,
-# dataclasses.replace and load_config's overrides are all covered. A check raises TypeError (wrong
-# type) or ValueError (out of range) naming "<Config>.<field>", the value and what is allowed,
-# and stores the value normalised (numpy scalars -> int / float / bool, lists -> tuples): the
-# configs stay hashable, config_dict stays JSON-ready and equal configs hash equally.
 
-
-def _label(cfg, name: str) -> str:
+def field_label(cfg, name: str) -> str:
     return f"{type(cfg).__name__}.{name}"
 
 
-def _store(cfg, name: str, value: Any) -> None:
+def store_field(cfg, name: str, value: Any) -> None:
     object.__setattr__(cfg, name, value)  # the configs are frozen
 
 
-def _int(cfg, name: str, min: int, max: int | None = None) -> None:
-    _store(cfg, name, check_int(_label(cfg, name), getattr(cfg, name), min=min, max=max))
+def int_field(cfg, name: str, min: int, max: int | None = None) -> None:
+    store_field(cfg, name, check_int(field_label(cfg, name), getattr(cfg, name), min=min, max=max))
 
 
-def _optional_int(cfg, name: str, min: int, none: str) -> None:
+def optional_int_field(cfg, name: str, min: int, none: str) -> None:
     """An int >= ``min`` or None (``none``: what None means, for the message)."""
     value = getattr(cfg, name)
     if value is None:
         return
     try:
-        _store(cfg, name, check_int(_label(cfg, name), value, min=min))
+        store_field(cfg, name, check_int(field_label(cfg, name), value, min=min))
     except (TypeError, ValueError) as e:
         raise type(e)(f"{e} (or None: {none})") from None
 
 
-def _float(cfg, name: str, **bounds) -> None:
-    _store(cfg, name, check_float(_label(cfg, name), getattr(cfg, name), **bounds))
+def float_field(cfg, name: str, **bounds) -> None:
+    store_field(cfg, name, check_float(field_label(cfg, name), getattr(cfg, name), **bounds))
 
 
-def _choice(cfg, name: str, choices) -> None:
-    check_choice(_label(cfg, name), getattr(cfg, name), choices)
+def choice_field(cfg, name: str, choices) -> None:
+    check_choice(field_label(cfg, name), getattr(cfg, name), choices)
 
 
-def _bool(cfg, name: str) -> None:
+def bool_field(cfg, name: str) -> None:
     value = getattr(cfg, name)
     if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{_label(cfg, name)} must be True or False, got {value!r} "
+        raise TypeError(f"{field_label(cfg, name)} must be True or False, got {value!r} "
                         f"({type(value).__name__})")
-    _store(cfg, name, bool(value))
+    store_field(cfg, name, bool(value))
 
 
-def _seed(cfg, name: str) -> None:
-    _store(cfg, name, check_seed(_label(cfg, name), getattr(cfg, name)))
+def seed_field(cfg, name: str) -> None:
+    store_field(cfg, name, check_seed(field_label(cfg, name), getattr(cfg, name)))
 
 
-def _tuple(cfg, name: str, check_item: Callable[[str, Any], Any], what: str, *,
+def tuple_field(cfg, name: str, check_item: Callable[[str, Any], Any], what: str, *,
            length: int | None = None, unique: bool = False) -> None:
     """A non-empty tuple (a list is taken as one) of ``what``, each entry passed through
     ``check_item(label, entry)``; ``length``: exactly that many; ``unique``: no repeats."""
-    label, value = _label(cfg, name), getattr(cfg, name)
+    label, value = field_label(cfg, name), getattr(cfg, name)
     if isinstance(value, list):
         value = tuple(value)
     if not isinstance(value, tuple):
@@ -115,182 +109,15 @@ def _tuple(cfg, name: str, check_item: Callable[[str, Any], Any], what: str, *,
             raise type(e)(f"{e} ({name} = {value!r})") from None
     if unique and len(set(items)) < len(items):
         raise ValueError(f"{label} must list each entry once, got {value!r}")
-    _store(cfg, name, tuple(items))
+    store_field(cfg, name, tuple(items))
 
 
-def _positive_int(label: str, value: Any) -> int:
+def positive_int(label: str, value: Any) -> int:
     return check_int(label, value, min=1)
 
 
-def _positive_float(label: str, value: Any) -> float:
+def positive_float(label: str, value: Any) -> float:
     return check_float(label, value, min=0.0, min_open=True)
-
-
-def _bins(cfg) -> None:
-    # Every dimension needs 2 bins: StackingNetConfig refuses fewer, and one bin (always the
-    # centre 0) carries nothing. The grip may have more than 2: its command is binary (grip >= 0
-    # opens, osil.stacking.task) and both the stored bins (equal width over [-1, 1]) and the
-    # head's (the upper half opens) split any count >= 2 into close / open.
-    from osil.stacking.actions import ACTION_DIM  # numpy only
-
-    _tuple(cfg, name="bins", check_item=lambda label, v: check_int(label, v, min=2),
-           what="bin counts (dx, dy, dz, grip), each >= 2", length=ACTION_DIM)
-
-
-# ParticleConfig's default lists every architecture (tests/test_config_validation.py pins it to
-# osil.particle.models.ARCHITECTURES): only other names import that module, which pulls in
-# torch (~1.5 s in every process that imports this one, spawned data-collection workers too).
-_PARTICLE_ARCHITECTURES = ("plain_lstm", "lstm_attention", "final_state_attention")
-
-
-def _architecture(label: str, name: Any) -> str:
-    if name in _PARTICLE_ARCHITECTURES:
-        return name
-    from osil.particle.models import ARCHITECTURES
-
-    return check_choice(label, name, ARCHITECTURES)
-
-
-def _landmark_count(label: str, n: Any) -> int:
-    from osil.particle.env import check_num_landmarks  # local: avoid an import cycle
-
-    n = check_int(label, n)
-    try:
-        return check_num_landmarks(n)
-    except ValueError as e:
-        raise ValueError(f"{label}: {e}") from None
-
-
-@dataclass(frozen=True)
-class ParticleConfig:
-    """Particle reaching (paper Appendix A): data, three architectures, training, evaluation."""
-
-    landmarks: tuple[int, ...] = tuple(range(2, 11))
-    """Numbers of landmarks N; each N gets its own dataset and its own policies."""
-    demos_per_task: int = 100
-    """Training demonstrations per task (>= 2: training pairs one with another). A task is the
-    identity of the landmark to reach, so each N has N tasks and N * demos_per_task training
-    demonstrations."""
-    test_demos_per_task: int = 20
-    """Held-out demonstrations per task (unseen demonstrations and initial configurations)."""
-    episode_steps: int = 50
-    """Control steps per episode (demonstrations and evaluation)."""
-    noise_std: float = 0.1
-    """Std of the Gaussian noise injected into the demonstrator's actions when collecting."""
-    architectures: tuple[str, ...] = _PARTICLE_ARCHITECTURES
-    """Architectures to train, names from :data:`osil.particle.models.ARCHITECTURES`."""
-    iterations_plain_lstm: int = 5000
-    """Training iterations (minibatches) for the plain LSTM, per N."""
-    iterations_lstm_attention: int = 2000
-    """Training iterations for the LSTM with attention, per N."""
-    iterations_final_state_attention: int = 2000
-    """Training iterations for final state with attention, per N."""
-    batch_tasks: int = 32
-    """Conditioning demonstrations per minibatch (tasks sampled with replacement)."""
-    pairs_per_demo: int = 4
-    """Observation-action pairs per conditioning demonstration, drawn from another demonstration
-    of the same task."""
-    iterations_per_epoch: int = 50
-    """Iterations that make one 'epoch' on the learning curves (appendix Figure 3)."""
-    eval_every_epochs: int = 4
-    """Evaluate train and test success every this many epochs for the learning curves."""
-    curve_episodes: int = 50
-    """Episodes per split at each learning-curve evaluation point."""
-    eval_episodes: int = 100
-    """Episodes per split and N in the final evaluation (Tables 1 and 2): the paper uses 100."""
-    demo_stride: int = 5
-    """The LSTM models read every demo_stride-th frame of a demonstration (plus the last)."""
-    plain_lstm_hidden: int = 512
-    """Hidden units of the plain LSTM (the paper: 512)."""
-    attention_lstm_hidden: int = 128
-    """Hidden units of the per-landmark LSTM of 'LSTM with attention' (not given by the paper)."""
-    attention_dim: int = 64
-    """Width of the soft attention's query and context vectors."""
-    mlp_hidden: int = 128
-    """Width of the two hidden layers of the action MLP."""
-    learning_rate: float = 1e-3
-    """Adamax learning rate (the paper: 0.001 in every experiment)."""
-    threads: int = 1
-    """torch intra-op threads. One is fastest for these small models: measured on 2 busy cores,
-    the plain LSTM trained at 15.6 it/s with 1 thread and 1.1 it/s with 2 (oversubscription)."""
-    seed: int = 0
-    """Master seed: data, initialisation, minibatches and evaluation derive from it."""
-
-    def __post_init__(self):
-        _tuple(self, "landmarks", _landmark_count, "landmark counts", unique=True)
-        # >= 2: the paired sampler conditions on one demonstration of a task and imitates
-        # another, and the training-split evaluation starts from another one than it shows
-        _int(self, "demos_per_task", 2)
-        _int(self, "test_demos_per_task", 1)
-        _int(self, "episode_steps", 1)
-        _float(self, "noise_std", min=0.0)
-        _tuple(self, "architectures", _architecture, "architecture names", unique=True)
-        for name in ("iterations_plain_lstm", "iterations_lstm_attention",
-                     "iterations_final_state_attention", "batch_tasks", "pairs_per_demo",
-                     "iterations_per_epoch", "eval_every_epochs", "curve_episodes",
-                     "eval_episodes", "demo_stride", "plain_lstm_hidden",
-                     "attention_lstm_hidden", "attention_dim", "mlp_hidden", "threads"):
-            _int(self, name, 1)
-        _float(self, "learning_rate", min=0.0, min_open=True)
-        _seed(self, "seed")
-
-
-@dataclass(frozen=True)
-class StackingDataConfig:
-    """Block stacking data (paper section 5): task set, demonstrations, demonstrator checks."""
-
-    split_seed: int = 0
-    """Seed of the 140 training / 43 test layout split (``osil.stacking.layouts``)."""
-    train_max_stages: int = 7
-    """Collect training demonstrations for the training layouts with at most this many stages
-    (7 covers them all)."""
-    test_max_stages: int = 8
-    """Collect held-out demonstrations for the test layouts with at most this many stages
-    (8 covers them all)."""
-    layouts_per_stage: int = 0
-    """If > 0, at most this many layouts per stage count and split (0: all of them)."""
-    demos_per_task: int = 24
-    """Successful training demonstrations per training layout (the paper: 1000; >= 2: training
-    pairs one with another). ``small`` keeps all 140 training layouts with 24 each rather than
-    fewer layouts with more: generalising to the test layouts needs many layouts, and notebook
-    01 collects 24 + 10 per layout within its ~45 min on 2 cores."""
-    test_demos_per_task: int = 10
-    """Successful demonstrations per layout held out for evaluation (conditioning on unseen
-    demonstrations), for training and test layouts alike (an evaluation with more episodes per
-    layout cycles through them, each episode from its own initial state)."""
-    noise_std: float = 0.1
-    """Std of the Gaussian noise injected into the demonstrator's actions (in [-1, 1])."""
-    bins: tuple[int, ...] = (21, 21, 21, 2)
-    """Bins per action dimension of the stored discretised actions (dx, dy, dz, grip), each
-    >= 2."""
-    demos_per_shard: int = 10
-    """Demonstrations per collection job (the unit a killed collection resumes from)."""
-    max_attempts_per_demo: int = 4
-    """A shard gives up after this many attempts per wanted demonstration (failures are not
-    stored; a shard that cannot fill its quota raises with the layout's success rate)."""
-    workers: int = 2
-    """Worker processes for collection and demonstrator evaluation."""
-    demonstrator_max_stages: int = 8
-    """Evaluate the scripted demonstrator on layouts of 1..this many stages."""
-    demonstrator_episodes: int = 40
-    """Demonstrator episodes per stage count (spread over that count's layouts), per noise
-    setting, for the Demo column and Table 7."""
-    seed: int = 0
-    """Master seed of block placements and injected noise."""
-
-    def __post_init__(self):
-        _seed(self, "split_seed")
-        _int(self, "train_max_stages", 1)
-        _int(self, "test_max_stages", 1)
-        _int(self, "layouts_per_stage", 0)
-        _int(self, "demos_per_task", 2)  # the policies' paired sampler needs two per task
-        _int(self, "test_demos_per_task", 1)
-        _float(self, "noise_std", min=0.0)
-        _bins(self)
-        for name in ("demos_per_shard", "max_attempts_per_demo", "workers",
-                     "demonstrator_max_stages", "demonstrator_episodes"):
-            _int(self, name, 1)
-        _seed(self, "seed")
 
 
 @dataclass(frozen=True)
@@ -301,6 +128,17 @@ class _Registry:
 
 _REGISTRY = _Registry()
 
+# Where each experiment's config and presets live: a family registers them when its config
+# module is imported, which load_config does on first use. Names, not imports: this module sits
+# below every family and imports none of them.
+FAMILY_CONFIGS = {
+    "particle": "osil.particle.config",
+    "particle_budget": "osil.particle.config",
+    "stacking_data": "osil.stacking.config",
+    "stacking": "osil.stacking.config",
+    "stacking_studies": "osil.stacking.config",
+}
+
 
 def register(name: str, cls: type, presets: dict[str, Any]) -> None:
     """Register an experiment config class and its ``ci``/``small``/``paper`` presets."""
@@ -309,83 +147,6 @@ def register(name: str, cls: type, presets: dict[str, Any]) -> None:
         raise ValueError(f"experiment {name!r} lacks presets for scales {sorted(missing)}")
     _REGISTRY.configs[name] = cls
     _REGISTRY.presets[name] = presets
-
-
-def _particle_presets() -> dict[str, ParticleConfig]:
-    small = ParticleConfig()
-    ci = dataclasses.replace(
-        small,
-        landmarks=(2, 5),
-        demos_per_task=10,
-        test_demos_per_task=4,
-        iterations_plain_lstm=20,
-        iterations_lstm_attention=20,
-        iterations_final_state_attention=20,
-        batch_tasks=8,
-        iterations_per_epoch=10,
-        eval_every_epochs=1,
-        curve_episodes=8,
-        eval_episodes=10,
-        plain_lstm_hidden=32,
-        attention_lstm_hidden=16,
-    )
-    paper = dataclasses.replace(
-        small,
-        demos_per_task=1000,
-        test_demos_per_task=100,
-        iterations_plain_lstm=50_000,
-        iterations_lstm_attention=50_000,
-        iterations_final_state_attention=10_000,
-        iterations_per_epoch=50,
-        eval_every_epochs=10,
-        curve_episodes=100,
-        eval_episodes=100,
-        demo_stride=1,
-    )
-    return {"ci": ci, "small": small, "paper": paper}
-
-
-register("particle", ParticleConfig, _particle_presets())
-
-
-def _particle_budget_presets() -> dict[str, ParticleConfig]:
-    # The plain LSTM's budget curve (notebook 05): the paper's 1000 demonstrations per task and
-    # 50k iterations at N = 4, 7, 10, a curve point of 100 episodes per split every 2 500
-    # iterations; the rest as small's particle preset (demo_stride 5 included: the paper's
-    # stride 1 costs ~5x per iteration, and paper scale uses it).
-    particle = _particle_presets()
-    small = dataclasses.replace(
-        particle["small"], landmarks=(4, 7, 10), architectures=("plain_lstm",),
-        demos_per_task=1000, iterations_plain_lstm=50_000, iterations_per_epoch=50,
-        eval_every_epochs=50, curve_episodes=100, eval_episodes=100,
-    )
-    ci = dataclasses.replace(
-        particle["ci"], landmarks=(2, 4), architectures=("plain_lstm",), demos_per_task=20,
-        iterations_plain_lstm=60, iterations_per_epoch=10, eval_every_epochs=2,
-        curve_episodes=10,
-    )
-    paper = dataclasses.replace(small, demo_stride=1, test_demos_per_task=100)
-    return {"ci": ci, "small": small, "paper": paper}
-
-
-register("particle_budget", ParticleConfig, _particle_budget_presets())
-
-
-def _stacking_data_presets() -> dict[str, StackingDataConfig]:
-    small = StackingDataConfig()
-    ci = dataclasses.replace(
-        small, train_max_stages=1, test_max_stages=2, layouts_per_stage=2, demos_per_task=3,
-        test_demos_per_task=2, demos_per_shard=3, demonstrator_max_stages=2,
-        demonstrator_episodes=2,
-    )
-    paper = dataclasses.replace(
-        small, train_max_stages=7, test_max_stages=8, demos_per_task=1000,
-        test_demos_per_task=100, demos_per_shard=50, workers=16, demonstrator_episodes=1000,
-    )
-    return {"ci": ci, "small": small, "paper": paper}
-
-
-register("stacking_data", StackingDataConfig, _stacking_data_presets())
 
 
 def resolve_scale(scale: str) -> str:
@@ -406,9 +167,12 @@ def load_config(experiment: str, scale: str, **overrides: Any):
     a bad value is refused by the config class itself (``TypeError`` / ``ValueError`` naming the
     field, the value and what is allowed). A list given for a tuple field is taken as a tuple.
     """
+    if experiment not in _REGISTRY.configs and experiment in FAMILY_CONFIGS:
+        importlib.import_module(FAMILY_CONFIGS[experiment])  # registers its presets
     if experiment not in _REGISTRY.configs:
         raise ValueError(
-            f"unknown experiment {experiment!r}: choose one of {sorted(_REGISTRY.configs)}"
+            f"unknown experiment {experiment!r}: choose one of "
+            f"{sorted(set(_REGISTRY.configs) | set(FAMILY_CONFIGS))}"
         )
     scale = resolve_scale(scale)
     base = _REGISTRY.presets[experiment][scale]
@@ -443,329 +207,3 @@ def config_hash(obj: Any, length: int = 12) -> str:
         obj = {"__class__": type(obj).__name__, **config_dict(obj)}
     text = json.dumps(obj, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:length]
-
-
-@dataclass(frozen=True)
-class StackingConfig:
-    """Block stacking policies (paper sections 4-5, appendix B): BC, DAgger, Snapshot and
-    Final-state variants, their training, evaluation and stage-wise learning curves."""
-
-    data_scale: str = "small"
-    """Scale preset of the ``stacking_data`` config the policies train and evaluate on."""
-    methods: tuple[str, ...] = ("bc", "dagger", "snapshot", "final_state")
-    """Variants (default: the paper's four; the Demo policy is always evaluated): ``bc`` (full
-    demonstration, behavioural cloning), ``dagger`` (full, DAgger),
-    ``snapshot`` (stage-end frames, DAgger), ``final_state`` (last frame, DAgger), all four with
-    ``action_head``; ``bc_continuous`` / ``dagger_continuous`` and ``bc_discrete`` /
-    ``dagger_discrete`` (``bc`` / ``dagger`` with the l2 / the cross-entropy head whatever
-    ``action_head`` says: the measurement behind the default head), ``snapshot_bc`` /
-    ``final_state_bc`` (the BC pre-training of ``snapshot`` / ``final_state`` evaluated on its
-    own; no extra training). A pinned method of the default head listed beside ``bc`` /
-    ``dagger`` is swapped for the other head's (``experiment.resolve_methods``), so a list
-    meant as a head comparison compares the two heads whichever ``action_head`` is set."""
-    max_stages: int | None = None
-    """Train and evaluate only on the data's tasks with at most this many stages (None: all)."""
-    D: int = 32
-    """Per-block embedding size of the demonstration and context networks (paper: 64)."""
-    heads: int = 2
-    """Query heads of the attention layers."""
-    hidden: tuple[int, ...] = (128, 128)
-    """Manipulation network MLP widths (paper: not stated; 256 x 2 in the network default)."""
-    action_head: str = "discrete"
-    """``discrete`` (cross-entropy over ``bins`` per dimension; ensembles average distributions;
-    the greedy action is the most likely bin) or ``continuous`` (l2 on the noise-free action;
-    ensembles average means). Default by measurement at ``small`` (full demonstration, 15k BC
-    iterations; train 1 stage n = 200 / train 2 stages n = 400 / test 2 stages n = 120): without
-    weight averaging, BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2, DAGGER
-    after 2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%; with ``ema_decay = 0.999``
-    (the committed figures), BC 66.5 / 2.5 / 3.3% against 70.0 / 4.5 / 0.0%, DAGGER after 3
-    rounds 100 / 91.8 / 95.0% against 98.5 / 32.2 / 15.8% (99.0 / 46.0 / 37.5% in an earlier
-    run whose rollouts batched differently: the l2 DAGGER's spread). (l2 caught up only with
-    twice the BC budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
-    bins: tuple[int, ...] = (11, 11, 11, 2)
-    """Bins per action dimension of the discrete head (dx, dy, dz, grip), each >= 2."""
-    dropout_p: float = 0.95
-    """Temporal dropout: share of demonstration steps thrown away, in [0, 1) (section 4.1; only the
-    full-demonstration variants read it). The ``small`` preset uses 0.8: our demonstrations are
-    recorded at the control rate (~50 steps a stage), where 0.95 keeps 3 frames of a one-stage
-    demonstration (0.8 keeps 10)."""
-    max_frames_per_stage: int = 0
-    """If > 0, temporal dropout keeps at most this many frames of each stage: stage ``s`` keeps
-    ``min(ceil(L_s (1 - dropout_p)), max_frames_per_stage)`` of its ``L_s`` steps, drawn within
-    the stage, so that the frames (and the cost) of a demonstration grow with its stages, not
-    with how finely it was recorded. 0 = the paper's rule over the whole demonstration."""
-    batch_tasks: int = 8
-    """Conditioning demonstrations (tasks drawn with replacement) per batch."""
-    batch_grouping: str = "none"
-    """``none``: a batch's tasks are drawn uniformly with replacement (the paper); ``stages``:
-    all tasks of a batch share their number of stages (a stage count is drawn in proportion to
-    its tasks, then tasks uniformly within it: every task keeps its chance per draw, only
-    which tasks share a batch changes). A batch is padded to its longest demonstration, so
-    mixing 1- and 7-stage tasks spends most of the compute on padding."""
-    pairs_per_demo: int = 8
-    """Observation-action pairs per conditioning demonstration (from another trajectory)."""
-    bc_iterations: int = 3000
-    """Behavioural cloning iterations (also the pre-training of every DAgger variant)."""
-    dagger_rounds: int = 2
-    """DAgger rounds after the BC pre-training (each: roll out, label, aggregate, retrain); 0:
-    the DAgger methods are their BC pre-training."""
-    dagger_episodes_per_task: int = 8
-    """Rollouts per training task per DAgger round."""
-    dagger_iterations: int = 1500
-    """Training iterations per DAgger round."""
-    eval_dagger_rounds: bool = True
-    """Also evaluate every DAgger method's policy after each round before its last (its round 0
-    is its BC partner's evaluation): the "success by round" table of notebook 03. Costs one
-    evaluation per intermediate round and method (none with one round)."""
-    ema_decay: float = 0.0
-    """In (0, 1): act with an exponential moving average of the weights (Polyak averaging, updated
-    after every step with this decay; it spans ~1/(1 - decay) iterations) instead of the last
-    iterate: evaluation, stage-wise curves and DAgger rollouts use the average, training is
-    unchanged. 0 = off (the last iterate, as the paper)."""
-    dagger_beta: float = 0.5
-    """DAgger's mixture policy (Ross et al. 2011): in round r's rollouts each step executes the
-    scripted labeller's action instead of the policy's with probability ``dagger_beta ** r``
-    (0: the policy alone). Measured (Snapshot, one round of 5k iterations from the same BC
-    checkpoint, stage-wise success on stages 1 / 2, n = 60 / 40): 0 gave 35% / 2.5%, 0.5 gave
-    100% / 27.5%, against 78% / 27.5% before the round."""
-    iterations_per_epoch: int = 100
-    """Iterations per epoch (one history row; checkpoints every epoch)."""
-    stagewise_every_epochs: int = 10
-    """Stage-wise evaluation (appendix B.5, Figure 7) every this many epochs (0: never)."""
-    stagewise_episodes: int = 2
-    """Stage-wise episodes per training task and stage at each evaluation point."""
-    stagewise_episodes_per_stage: int = 0
-    """If > 0, replaces ``stagewise_episodes``: at each point, this many one-stage episodes per
-    stage index, spread round-robin over the training tasks that have that stage (with 140
-    tasks, two per task and stage would be 1 150 episodes a point)."""
-    ensemble: int = 10
-    """K downsampled copies of the demonstration whose predictions are averaged (full)."""
-    eval_steps_per_stage: int | None = None
-    """Time limit of a learned or scripted policy's episodes, in control steps per stage: a full
-    episode of ``S`` stages (from stage ``k``) gets ``eval_steps_per_stage * (S - k)``, a
-    one-stage episode this many. Every evaluation, DAgger rollout and stage-wise point uses it;
-    demonstration collection keeps the environment's own limit. None: that limit
-    (``osil.stacking.task.STEPS_PER_STAGE``, 120). The paper gives none. ``small`` uses 90:
-    in its 120-step evaluation the learned policies' successful episodes took a median 45 and
-    at most 108 steps a stage (99th percentile <= 75), the scripted demonstrator's at most 73,
-    and 90 would have turned 1 of 817 learned successes into a time-out while cutting 23% of
-    the learned policies' steps (most of them are in episodes that time out)."""
-    eval_episodes_per_task: int = 10
-    """Evaluation episodes per task, each conditioned on a different held-out demonstration
-    (cycled when the task has fewer; the paper: 100)."""
-    eval_min_episodes_per_cell: int = 0
-    """At least this many final-evaluation episodes per cell (split x number of stages): a task
-    gets ``max(eval_episodes_per_task, ceil(this / tasks in its cell))`` episodes, so that
-    cells of few layouts (3 test layouts of 8 stages) still get their count. 0: off."""
-    round_eval_min_episodes_per_cell: int = 0
-    """The same minimum for the evaluations of the DAgger rounds before the last (with
-    ``round_eval_episodes_per_task``). 0: off."""
-    round_eval_episodes_per_task: int | None = None
-    """Episodes per task of the evaluations of the DAgger rounds before the last (the "success
-    by round" table, ``eval_dagger_rounds``); None: ``eval_episodes_per_task``. Fewer make the
-    table cheaper (its rows carry their episode counts and intervals); the final policies always
-    get ``eval_episodes_per_task``."""
-    eval_workers: int = 2
-    """Worker processes for evaluation and DAgger rollouts."""
-    train_workers: int = 1
-    """Processes training methods side by side (methods that share a BC pre-training stay in
-    one); each trains on ``torch_threads`` threads and evaluates with
-    ``max(1, eval_workers // processes)`` workers (fewer processes than this when there are
-    fewer training runs). 1: everything in this process."""
-    batch_envs: int = 16
-    """Environments stepped in lockstep per worker (one network forward per step)."""
-    torch_threads: int = 1
-    """Torch intra-op threads (1: measured fastest on a shared 2-core CPU)."""
-    grip_loss: str = "l2"
-    """Continuous head: ``l2`` on the grip too, or ``logistic`` (binary cross-entropy on the
-    open/close sign; the greedy grip is +-1)."""
-    grip_switch_weight: float = 1.0
-    """Loss weight (> 0) of the (rare) samples whose grip label switches the last grip command."""
-    attention_init_scale: float = 1.0
-    """Initial scale of the attention scoring vectors (1: default init)."""
-    pos_scale: float = 10.0
-    """Input preprocessing: block positions (m) x this before the network (10: 10 cm -> 1)."""
-    robot_scale: tuple[float, ...] = (20.0, 1.0)
-    """Input preprocessing: gripper state (opening in m, grip command +-1) x these."""
-    seed: int = 0
-    """Master seed of network init, batches, rollouts and evaluation placements."""
-
-    def __post_init__(self):
-        from osil.stacking.methods import METHODS  # torch-free, unlike osil.stacking.experiment
-
-        _choice(self, "data_scale", SCALES)
-        # repeats allowed: experiment.resolve_methods drops them
-        _tuple(self, "methods", lambda label, m: check_choice(label, m, METHODS),
-               "method names")
-        _optional_int(self, "max_stages", 1, "all stages")
-        _int(self, "D", 1)
-        _int(self, "heads", 1)
-        _tuple(self, "hidden", _positive_int, "layer widths >= 1")
-        _choice(self, "action_head", ("discrete", "continuous"))
-        _bins(self)
-        _float(self, "dropout_p", min=0.0, max=1.0, max_open=True)  # 1 would keep no step
-        _int(self, "max_frames_per_stage", 0)
-        _choice(self, "batch_grouping", ("none", "stages"))
-        for name in ("batch_tasks", "pairs_per_demo", "bc_iterations"):
-            _int(self, name, 1)
-        _int(self, "dagger_rounds", 0)  # 0: the DAgger methods are their BC pre-training
-        _int(self, "dagger_episodes_per_task", 1)
-        _int(self, "dagger_iterations", 1)
-        _bool(self, "eval_dagger_rounds")
-        _float(self, "ema_decay", min=0.0, max=1.0, max_open=True)  # 1 would never move
-        _float(self, "dagger_beta", min=0.0, max=1.0)  # a probability per round
-        _int(self, "iterations_per_epoch", 1)
-        _int(self, "stagewise_every_epochs", 0)
-        for name in ("stagewise_episodes", "ensemble", "eval_episodes_per_task"):
-            _int(self, name, 1)
-        for name in ("stagewise_episodes_per_stage", "eval_min_episodes_per_cell",
-                     "round_eval_min_episodes_per_cell"):
-            _int(self, name, 0)
-        _optional_int(self, "round_eval_episodes_per_task", 1, "eval_episodes_per_task")
-        _optional_int(self, "eval_steps_per_stage", 1, "the environment's STEPS_PER_STAGE")
-        for name in ("eval_workers", "train_workers", "batch_envs", "torch_threads"):
-            _int(self, name, 1)
-        _choice(self, "grip_loss", ("l2", "logistic"))
-        # > 0: a weight of 0 drops the switch samples, and a batch of them alone would divide by 0
-        _float(self, "grip_switch_weight", min=0.0, min_open=True)
-        _float(self, "attention_init_scale", min=0.0, min_open=True)
-        _float(self, "pos_scale", min=0.0, min_open=True)
-        _tuple(self, "robot_scale", _positive_float, "factors > 0 for (opening, grip command)",
-               length=2)
-        _seed(self, "seed")
-
-
-def _stacking_presets() -> dict[str, StackingConfig]:
-    # small: every stage count (1-7 train, 2-8 test) on 2 cores in an afternoon; what each
-    # choice measured is in docs/long_horizons.md and docs/results.md.
-    # - batch_grouping + max_frames_per_stage: long demonstrations pad little and cost about
-    #   their number of stages, not their length in steps.
-    # - dropout_p 0.8, not 0.95: at the control rate 0.95 keeps ~3 frames a stage.
-    # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
-    # - evaluation is most of the budget: >= 100 episodes per (split, stage count) cell, and
-    #   the DAgger round before the last is not evaluated (eval_dagger_rounds).
-    # - eval_workers 2 with train_workers 2: each training process evaluates in-process; 4
-    #   (two workers each) was measured slower on 2 cores, its extra processes taking CPU from
-    #   the training on the critical path (speed only, in no key; docs/long_horizons.md).
-    # - stage-wise points: 20 one-stage episodes per stage index, not per task and stage.
-    # - eval_steps_per_stage 90: episodes that time out are most of the evaluation's steps,
-    #   and successes take <= 75 steps a stage in 99 of 100 (the field's docstring).
-    small = StackingConfig(
-        bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
-        dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
-        eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
-        round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
-        train_workers=2, eval_workers=2, dropout_p=0.8, max_frames_per_stage=8,
-        batch_grouping="stages", ema_decay=0.999, eval_steps_per_stage=90,
-    )
-    ci = dataclasses.replace(
-        small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
-        bc_iterations=40, dagger_rounds=1, dagger_episodes_per_task=2, dagger_iterations=20,
-        iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
-        eval_episodes_per_task=2, round_eval_episodes_per_task=None, eval_workers=1,
-        eval_min_episodes_per_cell=5, round_eval_min_episodes_per_cell=0,
-        stagewise_episodes_per_stage=0, max_frames_per_stage=3, batch_envs=8,
-        train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
-    )
-    # paper: from the dataclass defaults (the paper's choices: temporal dropout 0.95 over the
-    # whole demonstration, uniformly drawn batches, the last iterate, all stages), not from
-    # small, so that small's budget choices do not leak in. The rounds before the last get 5
-    # episodes per task (the paper reports no by-round table; 100 would be 16 evaluations of
-    # 18 300 episodes); stage-wise points every 5 000 iterations with 4 episodes per (task,
-    # stage), priced by benchmarks/stacking_workload.py (stage-wise points cost more CPU than
-    # training at finer settings).
-    paper = dataclasses.replace(
-        StackingConfig(), data_scale="paper", D=64, hidden=(256, 256), batch_tasks=64,
-        bc_iterations=100_000, dagger_rounds=5, dagger_episodes_per_task=20,
-        dagger_iterations=20_000, iterations_per_epoch=500, stagewise_every_epochs=10,
-        stagewise_episodes=4, eval_episodes_per_task=100, round_eval_episodes_per_task=5,
-        eval_workers=16, train_workers=4,
-    )
-    return {"ci": ci, "small": small, "paper": paper}
-
-
-register("stacking", StackingConfig, _stacking_presets())
-
-
-@dataclass(frozen=True)
-class StackingStudiesConfig:
-    """Notebook 04's studies of trained block-stacking policies (``osil.stacking.studies``):
-    ensembles (Table 5), relabellings (Table 6), one execution watched (Figures 4, 8-11),
-    rollout videos. Training and the main evaluation come from the ``stacking`` config of
-    ``stacking_scale``; nothing here changes a policy."""
-
-    stacking_scale: str = "small"
-    """Scale of the ``stacking`` config whose trained policies (and main evaluation) are
-    studied."""
-    method: str = "dagger"
-    """The policy studied (the paper: DAGGER on the full demonstration)."""
-    ensemble_sizes: tuple[int, ...] = (1, 2, 5, 10, 20)
-    """Downsampled copies of the demonstration per ensemble (Table 5); the main evaluation's
-    size is read from its cached rows."""
-    ensemble_min_episodes_per_cell: int = 30
-    """Episodes per number of stages (training and test tasks pooled, as in Table 5) of each
-    ensemble size: the first ones of the main evaluation's, the same for every size
-    (paired)."""
-    relabel_layout: str = "abcd"
-    """The training task whose relabellings are evaluated (Table 6: the 24 of ``abcd``)."""
-    relabel_demos_per_task: int = 10
-    """New demonstrations collected per relabelling to condition on."""
-    relabel_episodes_per_task: int = 30
-    """Evaluation episodes per relabelling (episode e conditions on demonstration e mod n)."""
-    attention_layout: str | None = "ab cde fg hij"
-    """The task of the watched execution (Figures 4, 8-11: a test task of the default split);
-    None: the first test task of the data."""
-    attention_episode: int = 0
-    """Which of the main evaluation's episodes of that task is watched (its initial state and
-    conditioning demonstration)."""
-    videos: bool = True
-    """Write MP4 rollout videos (a success and one per failure class found)."""
-    video_height: int = 180
-    """Height in pixels of each half of a video (the width is 4/3 of it)."""
-    video_fps: int = 25
-    """Frames per second of the videos (the control rate is 25 Hz: real time)."""
-
-    def __post_init__(self):
-        from osil.stacking.layouts import Layout, LayoutError
-        from osil.stacking.methods import METHODS
-
-        _choice(self, "stacking_scale", SCALES)
-        _choice(self, "method", tuple(METHODS))
-        _tuple(self, "ensemble_sizes", _positive_int, "ensemble sizes", unique=True)
-        _int(self, "ensemble_min_episodes_per_cell", 1)
-        for name in ("relabel_layout", "attention_layout"):
-            value = getattr(self, name)
-            if value is None and name == "attention_layout":
-                continue
-            try:
-                Layout.parse(value)
-            except (LayoutError, TypeError, AttributeError) as e:
-                raise ValueError(f"{_label(self, name)}: {value!r} is not a layout ({e}); "
-                                 "write towers top block first, e.g. 'ab cde'") from None
-        if Layout.parse(self.relabel_layout).num_blocks > 6:
-            raise ValueError(f"{_label(self, 'relabel_layout')}: {self.relabel_layout!r} has "
-                             "more than 6 blocks, so more than 720 relabellings; pick a "
-                             "smaller task")
-        _int(self, "relabel_demos_per_task", 1)
-        _int(self, "relabel_episodes_per_task", 1)
-        _int(self, "attention_episode", 0)
-        _bool(self, "videos")
-        _int(self, "video_height", 48)
-        _int(self, "video_fps", 1)
-
-
-def _stacking_studies_presets() -> dict[str, StackingStudiesConfig]:
-    small = StackingStudiesConfig()
-    ci = dataclasses.replace(
-        small, stacking_scale="ci", ensemble_sizes=(1, 2), ensemble_min_episodes_per_cell=2,
-        relabel_layout="ab c", relabel_demos_per_task=1, relabel_episodes_per_task=1,
-        attention_layout=None, video_height=72,
-    )
-    paper = dataclasses.replace(
-        small, stacking_scale="paper", ensemble_min_episodes_per_cell=100,
-        relabel_episodes_per_task=100,
-    )
-    return {"ci": ci, "small": small, "paper": paper}
-
-
-register("stacking_studies", StackingStudiesConfig, _stacking_studies_presets())

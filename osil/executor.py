@@ -171,7 +171,7 @@ class _ContextWithoutMain(mp_context.SpawnContext):
 
 def spawn_context() -> mp_context.SpawnContext:
     """A spawn context whose processes do not import the parent's ``__main__`` (for osil's own
-    process targets, e.g. the training processes of ``osil.stacking.experiment.run``)."""
+    process targets, e.g. the training processes of ``osil.stacking.learning.experiment.run``)."""
     return _ContextWithoutMain()
 
 

@@ -18,6 +18,7 @@ import os
 import pickle
 import struct
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -144,3 +145,25 @@ def load_pickle(path: str | Path) -> Any:
     except Exception as exc:  # intact bytes this code cannot rebuild: a stale cache entry
         raise CorruptFileError(
             path, f"cannot be unpickled by this code ({type(exc).__name__}: {exc})") from exc
+
+
+def parts_dir(path: str | Path) -> Path:
+    """Where the finished parts of ``path``'s computation wait until ``path`` is written."""
+    path = Path(path)
+    return path.with_name(path.name + ".parts")
+
+
+def cached_pickle(path: str | Path, fn: Callable[[Path], Any]) -> Any:
+    """``path``'s result, or ``fn(parts_dir)`` saved there: the computation keeps its finished
+    parts under :func:`parts_dir` (a killed run resumes from them), removed once the whole
+    result is saved."""
+    import shutil
+
+    path = Path(path)
+    if path.exists():
+        return load_pickle(path)
+    parts = parts_dir(path)
+    result = fn(parts)
+    save_pickle(path, result)
+    shutil.rmtree(parts, ignore_errors=True)
+    return result

@@ -13,6 +13,12 @@ import pandas as pd
 from osil.stats import wilson_interval
 
 
+def rate_fraction_cell(rate: float, episodes: int) -> str:
+    """:func:`rate_cell` of a success rate over ``episodes`` episodes."""
+    n = int(episodes)
+    return rate_cell(int(round(rate * n)), n)
+
+
 def rate_cell(successes: int, n: int) -> str:
     """``"97.0% [91.5, 99.0] (n=100)"``: a rate with its 95% interval and episode count."""
     lo, hi = wilson_interval(successes, n)

@@ -39,13 +39,13 @@ import numpy as np
 # arithmetic, the HDF5 reader.
 PACKAGES = ("numpy", "torch", "mujoco", "dm-control", "gymnasium-robotics", "h5py")
 
-_STACKING_WORLD = (
-    "osil.stacking.task", "osil.stacking.entities", "osil.stacking.fetch",
-    "osil.stacking.outcomes", "osil.stacking.layouts", "osil.stacking.actions", "osil.validate",
-)
+_STACKING_WORLD = tuple(f"osil.stacking.world.{m}" for m in (
+    "task", "entities", "fetch", "outcomes", "layouts", "actions")) + ("osil.validate",)
 _STACKING_LEARNING = (
-    "osil.stacking.network", "osil.stacking.policy", "osil.stacking.dagger",
-    "osil.stacking.evaluation", "osil.stacking.experiment", "osil.stacking.methods",
+    *(f"osil.stacking.learning.{m}" for m in (
+        "network", "policy", "dagger", "lockstep", "evaluation", "runs", "training", "sharding",
+        "experiment")),
+    "osil.stacking.data.splits", "osil.stacking.methods",
     "osil.nn.attention", "osil.nn.weightnorm", "osil.nn", "osil.data.sampler", "osil.train",
 )
 _PARTICLE = (
@@ -58,11 +58,12 @@ _PARTICLE = (
 CODE: dict[str, tuple[str, ...]] = {
     # demonstrations: the world, the scripted demonstrator, the collection loop and the file
     # layout; the demonstrator evaluation (Demo column) reads the same code
-    "stacking_data": (*_STACKING_WORLD, "osil.stacking.demonstrator", "osil.stacking.dataset",
-                      "osil.data.hdf5", "osil.data.collect", "osil.config:seed_for"),
+    "stacking_data": (*_STACKING_WORLD, "osil.stacking.world.demonstrator",
+                      "osil.stacking.data.dataset", "osil.data.hdf5", "osil.data.collect",
+                      "osil.config:seed_for"),
     # policies (checkpoints with their stage-wise points, DAgger rollouts) and evaluations:
     # the learning code plus the world they act in (the data key brings the data's own code)
-    "stacking_policy": (*_STACKING_WORLD, "osil.stacking.demonstrator", *_STACKING_LEARNING,
+    "stacking_policy": (*_STACKING_WORLD, "osil.stacking.world.demonstrator", *_STACKING_LEARNING,
                         "osil.config:seed_for"),
     "particle_data": (*_PARTICLE, "osil.data.hdf5", "osil.config:seed_for"),
     "particle_policy": (*_PARTICLE, "osil.particle.models", "osil.nn.attention",
@@ -75,8 +76,8 @@ CODE: dict[str, tuple[str, ...]] = {
 # reason; a module reached by imports must be in CODE[kind] or here (a test walks the imports),
 # so that a new dependency is a decision, not an accident.
 _REPORTS = {m: "reports and pictures, never cached" for m in (
-    "osil.reference", "osil.plotting", "osil.figures", "osil.stacking.report",
-    "osil.stacking.render")}
+    "osil.reference", "osil.plotting", "osil.figures", "osil.stacking.world.render")}
+_CONFIGS = "config classes and presets: a key reads their field values, not their code"
 _ALWAYS = {
     "osil": "the package's version string",
     "osil.config": "config classes and key hashing (seed_for, which draws seeds, is listed)",
@@ -85,29 +86,23 @@ _ALWAYS = {
     **_REPORTS,
 }
 _DATA_KEYED = {m: "covered by the data key, part of every policy key" for m in (
-    "osil.stacking.dataset", "osil.data.collect", "osil.data.hdf5")}
-_VIA_CONFIG = "reached only through osil.config's validation of field values"
+    "osil.stacking.data.dataset", "osil.data.collect", "osil.data.hdf5")}
 # where jobs run, never what they compute: every job is a pure function of its arguments (tested:
 # the same results on the local pool and on Ray, with 1 and 2 workers)
 _EXECUTOR = {"osil.executor": "where jobs run (local pool or Ray), never what they compute"}
 NEUTRAL: dict[str, dict[str, str]] = {
-    "stacking_data": {**_ALWAYS, **_EXECUTOR,
-                      "osil.stats": "success intervals of tables, never cached",
-                      "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG,
-                      "osil.nn.attention": _VIA_CONFIG, "osil.stacking.methods": _VIA_CONFIG},
-    "stacking_policy": {**_ALWAYS, **_DATA_KEYED, **_EXECUTOR,
-                        "osil.distributed": "keyed by experiment.run_key (its source "
-                        "fingerprint and the world size) for the runs that use it",
-                        "osil.stats": "success intervals of tables, never cached",
-                        "osil.particle.env": _VIA_CONFIG, "osil.particle.models": _VIA_CONFIG},
-    "particle_data": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,
-                      "osil.stacking.methods": _VIA_CONFIG, "osil.stacking.layouts": _VIA_CONFIG,
+    "stacking_data": {**_ALWAYS, **_EXECUTOR, "osil.stacking.config": _CONFIGS,
+                      "osil.stacking.methods": "method names, for the policies' config checks",
+                      "osil.stats": "success intervals of tables, never cached"},
+    "stacking_policy": {**_ALWAYS, **_DATA_KEYED, **_EXECUTOR, "osil.stacking.config": _CONFIGS,
+                        "osil.distributed": "keyed by the run key (its source fingerprint "
+                        "and the world size) for the runs that use it",
+                        "osil.stats": "success intervals of tables, never cached"},
+    "particle_data": {**_ALWAYS, "osil.particle.config": _CONFIGS,
                       **{m: "the training half of osil.particle.experiment" for m in (
                           "osil.particle.models", "osil.train", "osil.data.sampler", "osil.nn",
                           "osil.nn.attention", "osil.stats")}},
-    "particle_policy": {**_ALWAYS, "osil.stacking.actions": _VIA_CONFIG,
-                        "osil.stacking.methods": _VIA_CONFIG,
-                        "osil.stacking.layouts": _VIA_CONFIG,
+    "particle_policy": {**_ALWAYS, "osil.particle.config": _CONFIGS,
                         "osil.data.hdf5": "covered by the data key, part of the policy key"},
 }
 

@@ -13,7 +13,7 @@ import pytest
 
 import osil.stacking  # noqa: F401  (sets MUJOCO_GL before dm_control is imported)
 from osil.particle import env as P
-from osil.stacking import task as task_lib
+from osil.stacking.world import task as task_lib
 
 
 # ----------------------------------------------------------------------------- bad actions

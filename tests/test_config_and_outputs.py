@@ -33,7 +33,7 @@ def test_paper_stacking_preset_takes_none_of_smalls_budget_choices():
     """`paper` keeps the paper's recipe (the dataclass defaults) where `small` trades it for
     budget: temporal dropout 0.95 over the whole demonstration, uniformly drawn batches, the
     last iterate (no weight averaging)."""
-    from osil.config import StackingConfig
+    from osil.stacking.config import StackingConfig
 
     paper, small, default = (load_config("stacking", "paper"), load_config("stacking", "small"),
                              StackingConfig())

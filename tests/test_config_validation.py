@@ -8,14 +8,9 @@ import sys
 import numpy as np
 import pytest
 
-from osil.config import (
-    SCALES,
-    ParticleConfig,
-    StackingConfig,
-    StackingDataConfig,
-    config_hash,
-    load_config,
-)
+from osil.config import SCALES, config_hash, load_config
+from osil.particle.config import ParticleConfig
+from osil.stacking.config import StackingConfig, StackingDataConfig
 
 EXPERIMENTS = {"particle": ParticleConfig, "stacking_data": StackingDataConfig,
                "stacking": StackingConfig}

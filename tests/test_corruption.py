@@ -21,9 +21,9 @@ from osil.data.hdf5 import (
     CHECKSUM_ATTR,
     SCHEMA_VERSION,
     CorruptDemoFileError,
-    Demo,
     DemoFile,
     SchemaError,
+    StoredDemo,
     write_demos,
 )
 from osil.io import (
@@ -44,7 +44,7 @@ def _demos(rng):
     JSON and scalar attributes."""
 
     def demo(k, T, stages, blocks):
-        return Demo(
+        return StoredDemo(
             obs={"block_rel": rng.normal(size=(T + 1, blocks, 3)).astype(np.float32),
                  "gripper_state": rng.normal(size=(T + 1, 2)).astype(np.float32)},
             actions=rng.normal(size=(T, 4)).astype(np.float32),
@@ -342,7 +342,7 @@ def test_arrays_of_every_stored_dtype_round_trip(tmp_path):
               "u1": np.zeros(0, np.uint8), "b": np.array([True, False]),
               "be": np.arange(3, dtype=">f4"), "s": np.array([b"ab", b"c"]),
               "scalar": np.float32(2.5), "empty2d": np.zeros((0, 4), np.float32)}
-    demo = Demo(obs={"x": np.zeros((3, 1), np.float32)}, actions=np.zeros((2, 1), np.float32),
+    demo = StoredDemo(obs={"x": np.zeros((3, 1), np.float32)}, actions=np.zeros((2, 1), np.float32),
                 extras=arrays, attrs={"flag": False, "none": None, "list": [1, 2.5, "a"]})
     path = write_demos(tmp_path / "d.h5", {"t": [demo]}, family="toy", env_kwargs={})
     back = DemoFile(path).load("t", 0)

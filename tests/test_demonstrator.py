@@ -1,4 +1,4 @@
-"""Tests of the scripted stacking demonstrator (osil.stacking.demonstrator)."""
+"""Tests of the scripted stacking demonstrator (osil.stacking.world.demonstrator)."""
 
 from __future__ import annotations
 
@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import osil.stacking  # noqa: F401
-from osil.stacking import outcomes
-from osil.stacking import task as task_lib
-from osil.stacking.demonstrator import DEFAULT_NOISE_STD, ScriptedPolicy, run_episode
+from osil.stacking.world import outcomes
+from osil.stacking.world import task as task_lib
+from osil.stacking.world.demonstrator import DEFAULT_NOISE_STD, ScriptedPolicy, run_episode
 
 
 def _episode(layout, seed, noise=0.0, start_stage=0):

@@ -19,8 +19,9 @@ import torch
 from osil import distributed as D
 from osil.config import load_config
 from osil.provenance import state_digest
-from osil.stacking import experiment as X
-from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+from osil.stacking.learning import dagger, evaluation, experiment, sharding, training
+from osil.stacking.learning.policy import PairSampler, build_net, loss_fn, make_batch_fn
+from osil.stacking.learning.runs import Run
 from osil.train import CheckpointError, Trainer
 
 ITERS, STOP = 6, 2  # total iterations; the interrupted run stops (checkpointed) after STOP
@@ -54,7 +55,7 @@ def ci_cache(tmp_path_factory):
     """ci data collected once for the module (the workers read it)."""
     cache = tmp_path_factory.mktemp("ci_cache")
     with _cache_at(cache):
-        X.load_data(load_config("stacking", "ci"), progress=False)
+        experiment.load_data(load_config("stacking", "ci"), progress=False)
     return cache
 
 
@@ -79,11 +80,11 @@ def _trainer(path=None, cls=D.DistributedTrainer, record=None):
     """The ci BC network with the module's overrides, its trainer; ``record`` collects each
     step's shard digest."""
     cfg = _cfg()
-    data = X.load_data(cfg, progress=False)
+    data = experiment.load_data(cfg, progress=False)
     torch.manual_seed(0)
     sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo,
                           grouping=cfg.batch_grouping)
-    net = build_net(X.net_config(cfg, "bc"), data.train, 0, cfg.batch_tasks,
+    net = build_net(Run.of(cfg).net_config("bc"), data.train, 0, cfg.batch_tasks,
                     cfg.pairs_per_demo)
     common = dict(seed=1, meta={"architecture": "StackingPolicyNet"}, checkpoint_path=path,
                   iterations_per_epoch=1, checkpoint_every=1, device="cpu",
@@ -92,12 +93,12 @@ def _trainer(path=None, cls=D.DistributedTrainer, record=None):
         return Trainer(net, make_batch_fn(sampler), loss_fn, **common)
 
     def split(batch, rank, world):
-        shard = X.split_batch(batch, rank, world)
+        shard = sharding.split_batch(batch, rank, world)
         if record is not None:
             record.append(_shard_digest(shard))
         return shard
 
-    return cls(net, make_batch_fn(sampler), X.shard_loss_fn, split_fn=split, **common)
+    return cls(net, make_batch_fn(sampler), sharding.shard_loss_fn, split_fn=split, **common)
 
 
 def _outcome(t, shards=(), first_grad=None) -> dict:
@@ -145,7 +146,7 @@ def _dagger_run(rank: int) -> dict:
     """train_method of the ci DAgger (stage-wise points every epoch, one round of rollouts),
     counting the rollouts and evaluations this rank runs."""
     calls = {"rollouts": 0, "stagewise": 0}
-    real_roll, real_stage = X.DG.collect_rollouts, X.EV.evaluate_stagewise
+    real_roll, real_stage = dagger.collect_rollouts, evaluation.evaluate_stagewise
 
     def roll(*a, **k):
         calls["rollouts"] += 1
@@ -155,15 +156,15 @@ def _dagger_run(rank: int) -> dict:
         calls["stagewise"] += 1
         return real_stage(*a, **k)
 
-    X.DG.collect_rollouts, X.EV.evaluate_stagewise = roll, stage
+    dagger.collect_rollouts, evaluation.evaluate_stagewise = roll, stage
     cfg = _dagger_cfg()
-    tr = X.train_method(cfg, "dagger", progress=False)
-    path = X.checkpoint_path(cfg, "dagger", 1)
+    tr = training.train_method(cfg, "dagger", progress=False)
+    path = Run.of(cfg).checkpoint_path("dagger", 1)
     from osil.train import load_checkpoint
 
     return {"calls": calls, "history": tr.history, "digest": state_digest(tr.net),
-            "run_dir": str(X.run_dir(cfg)), "meta": load_checkpoint(path)["meta"],
-            "rollouts": sorted(p.name for p in X.run_dir(cfg).glob("*_rollouts.pkl"))}
+            "run_dir": str(Run.of(cfg).folder()), "meta": load_checkpoint(path)["meta"],
+            "rollouts": sorted(p.name for p in Run.of(cfg).folder().glob("*_rollouts.pkl"))}
 
 
 def _dagger_cfg():
@@ -239,7 +240,7 @@ def test_one_and_two_processes_see_the_same_data_and_reach_the_same_weights(
     one.fit(ITERS, progress=False)
     for r in range(2):
         two = two_process_runs[0][r]["straight"]
-        assert two["shards"] == [_shard_digest(X.split_batch(b, r, 2)) for b in batches]
+        assert two["shards"] == [_shard_digest(sharding.split_batch(b, r, 2)) for b in batches]
         assert two["rng"] == one.rng.bit_generator.state
         gmax = max(float(g.abs().max()) for g in grad1.values())
         for n, g in grad1.items():
@@ -270,8 +271,8 @@ def test_the_shards_together_are_the_batch_and_its_loss(ci_cache, monkeypatch):
     so a mean of means would not."""
     monkeypatch.setenv("OSIL_CACHE_DIR", str(ci_cache))
     cfg = _cfg()
-    data = X.load_data(cfg, progress=False)
-    net = build_net(X.net_config(cfg, "bc"), data.train, 0, cfg.batch_tasks, cfg.pairs_per_demo)
+    data = experiment.load_data(cfg, progress=False)
+    net = build_net(Run.of(cfg).net_config("bc"), data.train, 0, cfg.batch_tasks, cfg.pairs_per_demo)
     batch = make_batch_fn(PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo))(
         np.random.default_rng(5))
     net.zero_grad()
@@ -280,7 +281,7 @@ def test_the_shards_together_are_the_batch_and_its_loss(ci_cache, monkeypatch):
     g = torch.Generator().manual_seed(batch.seed)
     frames = net.prepare_demo(batch.demo, g, stage_ends=batch.stage_ends)
     for world in (2, 4):
-        shards = [X.split_batch(batch, r, world) for r in range(world)]
+        shards = [sharding.split_batch(batch, r, world) for r in range(world)]
         assert torch.equal(torch.cat([s.batch.target for s in shards]), batch.target)
         assert torch.equal(torch.cat([s.batch.obs.blocks for s in shards]), batch.obs.blocks)
         for r, s in enumerate(shards):
@@ -292,7 +293,7 @@ def test_the_shards_together_are_the_batch_and_its_loss(ci_cache, monkeypatch):
             assert torch.equal(part.mask, frames.mask[lo:lo + len(part.mask), :n])
             assert torch.equal(part.blocks, frames.blocks[lo:lo + len(part.mask), :n])
         net.zero_grad()
-        parts = [X.shard_loss_fn(net, s) for s in shards]
+        parts = [sharding.shard_loss_fn(net, s) for s in shards]
         weights = [float(w) for _, w in parts]
         total = sum(loss * w for (loss, _), w in zip(parts, weights)) / sum(weights)
         total.backward()
@@ -319,9 +320,9 @@ def test_rank_0_alone_rolls_out_and_evaluates(ci_cache, tmp_path, monkeypatch):
     assert len(runs[0]["rollouts"]) == 1 and runs[0]["rollouts"] == runs[1]["rollouts"]
     assert runs[0]["meta"]["world_size"] == 2
     cfg = _dagger_cfg()
-    assert "distributed" not in X.run_key(cfg)
-    assert str(X.run_dir(cfg)) != runs[0]["run_dir"]
-    assert "world_size" not in X.model_meta(cfg, "dagger", 1)
+    assert "distributed" not in Run.of(cfg).key
+    assert str(Run.of(cfg).folder()) != runs[0]["run_dir"]
+    assert "world_size" not in Run.of(cfg).model_meta("dagger", 1)
 
 
 def test_a_checkpoint_of_another_world_size_is_refused(two_process_runs, ci_cache, monkeypatch,
@@ -346,18 +347,18 @@ def test_a_batch_that_does_not_split_is_refused(ci_cache, monkeypatch):
     monkeypatch.setenv("OSIL_CACHE_DIR", str(ci_cache))
     cfg = _cfg()  # batch_tasks = 4
     with pytest.raises(ValueError, match="batch_tasks=4 does not split over 3 processes"):
-        X.check_world_size(cfg, 3)
-    data = X.load_data(cfg, progress=False)
+        sharding.check_world_size(cfg, 3)
+    data = experiment.load_data(cfg, progress=False)
     batch = make_batch_fn(PairSampler(data.train, 4, 2))(np.random.default_rng(0))
     with pytest.raises(ValueError, match="4 demonstrations does not split over 3"):
-        X.split_batch(batch, 0, 3)
+        sharding.split_batch(batch, 0, 3)
     with pytest.raises(ValueError, match="needs split_fn"):
         monkeypatch.setattr(D, "init_from_env", lambda: (0, 2))
         D.DistributedTrainer(torch.nn.Linear(2, 1), lambda rng: None, lambda m, b: None, seed=0)
 
 
 def test_the_launcher_refuses_bad_input_before_training(capsys, monkeypatch):
-    from osil.stacking import train as T
+    from osil.stacking.learning import train as T
 
     for argv, msg in [(["--scale", "ci", "--method", "nope"], "invalid choice: 'nope'"),
                       (["--scale", "ci", "--method", "bc", "--set", "batch_tasks"],
@@ -374,13 +375,13 @@ def test_the_launcher_refuses_bad_input_before_training(capsys, monkeypatch):
 
 
 def test_the_launcher_trains_under_torchrun(ci_cache, tmp_path):
-    """``torchrun --nproc-per-node 2 -m osil.stacking.train`` trains, writes a two-process
+    """``torchrun --nproc-per-node 2 -m osil.stacking.learning.train`` trains, writes a two-process
     checkpoint, and a second launch reads it back without training."""
     env = {**os.environ, "OSIL_CACHE_DIR": str(ci_cache), "MUJOCO_GL": "egl",
            "OSIL_DIST_TIMEOUT_S": "300"}
     env.pop("WORLD_SIZE", None)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-           "--master-port", str(_free_port()), "-m", "osil.stacking.train", "--scale", "ci",
+           "--master-port", str(_free_port()), "-m", "osil.stacking.learning.train", "--scale", "ci",
            "--method", "bc", "--no-progress", "--set", "bc_iterations=4",
            "--set", "iterations_per_epoch=2", "--set", "stagewise_every_epochs=0"]
     mtimes = []

@@ -14,22 +14,26 @@ import pandas as pd
 import pytest
 
 from osil.config import load_config, seed_for
-from osil.stacking import evaluation as EV
-from osil.stacking import experiment as X
+from osil.stacking.data import splits
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning import experiment
+from osil.stacking.learning.runs import Run
 
 # Evaluates the Demo policy of the ci config into the cache in parts of 4 episodes, counting
 # the episodes it runs; "started" is printed once the data is loaded.
 _SCRIPT = """
 from osil.config import load_config
-from osil.stacking import evaluation as EV, experiment as X
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning import experiment
+
 EV.PART_EPISODES = 4
 ran = []
 real = EV.run_episodes
 EV.run_episodes = lambda spec, eps, **kw: ran.extend(eps) or real(spec, eps, **kw)
 cfg = load_config("stacking", "ci", eval_episodes_per_task=6)
-data = X.load_data(cfg, progress=False)
+data = experiment.load_data(cfg, progress=False)
 print("started", flush=True)
-X.evaluate_demo(cfg, data, progress=False)
+experiment.evaluate_scripted(cfg, data, progress=False)
 print("ran", len(ran), flush=True)
 """
 
@@ -44,7 +48,7 @@ def test_an_evaluation_killed_midway_resumes_to_the_same_numbers(tmp_path, monke
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout.readline().strip() == "started"
-        run = X.run_dir(cfg)
+        run = Run.of(cfg).folder()
         deadline = time.monotonic() + 120
         while not list(run.glob("*.parts/part_*.pkl")) and time.monotonic() < deadline:
             time.sleep(0.05)
@@ -56,15 +60,15 @@ def test_an_evaluation_killed_midway_resumes_to_the_same_numbers(tmp_path, monke
             proc.kill()
     assert not list(run.glob("eval_*.pkl")), "a killed evaluation left a result"
     kept = len(list(run.glob("*.parts/part_*.pkl")))
-    total = 6 * (len(X.task_layouts(cfg)["train"]) + len(X.task_layouts(cfg)["test"]))
+    total = 6 * (len(splits.task_layouts(cfg)["train"]) + len(splits.task_layouts(cfg)["test"]))
     assert 1 <= kept < -(-total // 4), kept
     rerun = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
     assert rerun.returncode == 0, rerun.stderr
     assert f"ran {total - 4 * kept}" in rerun.stdout  # only the parts not yet done
     assert not list(run.glob("*.parts")) and not list(run.glob(".*.tmp"))
 
-    data = X.load_data(cfg, progress=False)
-    cached = X.evaluate_demo(cfg, data, progress=False)  # read back from the rerun's file
+    data = experiment.load_data(cfg, progress=False)
+    cached = experiment.evaluate_scripted(cfg, data, progress=False)  # read back from the rerun's file
     fresh = EV.evaluate(EV.ScriptedSpec(data.data_config.noise_std), data.heldout, 6,
                         seed_for(cfg.seed, "evaluation"), data.split_of, batch_envs=5,
                         steps_per_stage=cfg.eval_steps_per_stage)

@@ -17,8 +17,8 @@ import pytest
 from osil import executor as E
 from osil.config import load_config
 from osil.data.hdf5 import DemoFile
-from osil.stacking import dataset as D
-from osil.stacking import evaluation as EV
+from osil.stacking.data import dataset as D
+from osil.stacking.learning import evaluation as EV
 
 ROOT = Path(__file__).resolve().parents[1]
 HERE = Path(__file__).resolve().parent
@@ -234,10 +234,10 @@ def ray_local():
 
 def _trained_spec():
     """A briefly trained policy whose episodes end in different ways (as in test_provenance)."""
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.network import StackingNetConfig
-    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
-    from osil.stacking.task import load
+    from osil.stacking.learning.network import StackingNetConfig
+    from osil.stacking.learning.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
     from osil.train import Trainer
 
     def demos_of(layout, n):

@@ -26,7 +26,7 @@ import time
 
 import numpy as np
 
-from osil.data.hdf5 import Demo
+from osil.data.hdf5 import StoredDemo
 
 
 def slow_worker(shard):
@@ -37,7 +37,7 @@ def slow_worker(shard):
     time.sleep(delay)
     rng = np.random.default_rng(seed)
     T = 4 + seed % 3
-    demos = [Demo(obs={"x": rng.normal(size=(T + 1, 3)).astype(np.float32)},
+    demos = [StoredDemo(obs={"x": rng.normal(size=(T + 1, 3)).astype(np.float32)},
                   actions=rng.normal(size=(T, 2)).astype(np.float32),
                   extras={"stage_ends": np.arange(seed % 2, dtype=np.int32)},
                   attrs={"seed": seed, "k": k}) for k in range(2)]

@@ -16,7 +16,7 @@ import pandas as pd  # noqa: E402
 import pytest  # noqa: E402
 
 from osil import plotting as PL  # noqa: E402
-from osil.stacking import report as RP  # noqa: E402
+from osil.stacking.reports import plots, tables
 from osil.stats import wilson_interval  # noqa: E402
 
 
@@ -60,7 +60,7 @@ def test_palettes_have_distinct_colours_and_keep_black_for_the_paper():
     for head in ("continuous", "discrete"):
         methods = ["demo", "bc", "dagger", "snapshot", "final_state", "snapshot_bc",
                    "final_state_bc", f"bc_{head}", f"dagger_{head}"]
-        colours = RP.method_colours(methods)
+        colours = plots.method_colours(methods)
         assert _distinct(colours.values()), colours
         assert mcolors.to_rgb("black") not in {mcolors.to_rgb(c) for c in colours.values()}
 
@@ -68,7 +68,7 @@ def test_palettes_have_distinct_colours_and_keep_black_for_the_paper():
 # ---------------------------------------------------------------------------- Figure 3
 
 def test_figure_3_is_drawn_from_its_table(rng):
-    table = RP.success_by_stages_table(_evals(rng))
+    table = tables.success_by_stages_table(_evals(rng))
     back = _csv_round_trip(table)
     pd.testing.assert_frame_equal(back, table, check_dtype=False)
     row = table[(table["split"] == "train") & (table["stages"] == 1)
@@ -77,7 +77,7 @@ def test_figure_3_is_drawn_from_its_table(rng):
         wilson_interval(int(row["successes"]), int(row["episodes"])))
     assert row["paper"] == pytest.approx(99.1)  # Table 3, DAGGER, 1 stage
 
-    ax = RP.plot_success_by_stages(back, "train")
+    ax = plots.plot_success_by_stages(back, "train")
     heights = sorted(round(p.get_height(), 6) for p in ax.patches)
     want = sorted(round(100 * v, 6) for v in table.loc[table["split"] == "train", "success"])
     assert heights == want
@@ -121,7 +121,7 @@ def _history(rounds: int, points_per_round: int = 2) -> pd.DataFrame:
 
 
 def test_figure_7_table_pools_stages_and_marks_rounds():
-    table = RP.stagewise_table({"bc": _history(0), "dagger": _history(2)})
+    table = tables.stagewise_table({"bc": _history(0), "dagger": _history(2)})
     back = _csv_round_trip(table)
     assert set(back["stage"].astype(str)) == {"all", "1", "2"}
     pooled = table[(table["stage"] == "all") & (table["method"] == "dagger")]
@@ -132,7 +132,7 @@ def test_figure_7_table_pools_stages_and_marks_rounds():
     dg = table[table["method"] == "dagger"]
     assert dict(zip(dg["round"], dg["round_start"])) == {0: 0, 1: 400, 2: 800}
 
-    axes = RP.plot_stagewise_curves(back)
+    axes = plots.plot_stagewise_curves(back)
     assert axes.shape[0] * axes.shape[1] >= 3
     first = axes.flat[0]
     assert "all stages" in first.get_title() and "n = 40" in first.get_title()
@@ -157,7 +157,7 @@ def test_figure_7_table_pools_stages_and_marks_rounds():
     labels = [t.get_text() for legend in legends for t in legend.texts]
     assert "95% interval (Wilson)" in labels and any("round" in t for t in labels)
     # more panels than the grid's full rows: the legend takes the first empty cell
-    four = RP.plot_stagewise_curves(RP.stagewise_table({"dagger": _history(1).assign(
+    four = plots.plot_stagewise_curves(tables.stagewise_table({"dagger": _history(1).assign(
         stage3_success=0.1, stage3_episodes=10)}))
     assert not four.flat[4].axison and four.flat[4].get_legend() is not None  # 4 panels
 
@@ -165,7 +165,7 @@ def test_figure_7_table_pools_stages_and_marks_rounds():
 def test_figure_7_table_needs_episode_counts():
     h = _history(1).drop(columns=["stage2_episodes"])
     with pytest.raises(ValueError, match="stage2_episodes"):
-        RP.stagewise_table({"dagger": h})
+        tables.stagewise_table({"dagger": h})
 
 
 # ---------------------------------------------------------------------------- notebook 01
@@ -173,7 +173,7 @@ def test_figure_7_table_needs_episode_counts():
 def test_task_set_and_demonstrator_figures_from_their_tables(rng):
     counts = pd.DataFrame({"test": [0, 6, 3], "train": [10, 20, 0]},
                           index=pd.Index([1, 2, 8], name="stages"))
-    ax = RP.plot_task_set(_csv_round_trip(counts))
+    ax = plots.plot_task_set(_csv_round_trip(counts))
     assert all(t.get_rotation() == 0 for t in ax.get_xticklabels())
     assert [t.get_text() for t in ax.get_xticklabels()] == ["1", "2", "8"]
     assert sorted(t.get_text() for t in ax.texts if t.get_text()) == ["10", "20", "3", "6"]
@@ -181,16 +181,16 @@ def test_task_set_and_demonstrator_figures_from_their_tables(rng):
     episodes = {setting: pd.DataFrame({"stages": np.repeat([1, 2, 8], 40),
                                        "success": rng.random(120) < 0.9})
                 for setting in ("no noise", "noise 0.1")}
-    table = RP.demonstrator_success_table(episodes)
+    table = tables.demonstrator_success_table(episodes)
     assert list(table["paper"].iloc[:3]) == [99.1, 95.6, 29.0]  # Table 3; 8 stages: Table 4
-    ax = RP.plot_demonstrator_success(_csv_round_trip(table))
+    ax = plots.plot_demonstrator_success(_csv_round_trip(table))
     assert ax.get_title()
     labels = [t.get_text() for t in ax.get_legend().texts]
     assert "ours, no noise (n = 40 per point)" in labels
 
 
 def test_key_frames_are_lettered_from_their_table():
-    from osil.stacking import render
+    from osil.stacking.world import render
 
     img = np.zeros((60, 80, 3), np.uint8)
     frames = [{"label": "start", "step": 0, "image": img,
@@ -202,11 +202,11 @@ def test_key_frames_are_lettered_from_their_table():
     assert texts == {"a": (10.0, 20.0), "b": (30.0, 40.0)}  # c projects outside the frame
 
 
-@pytest.mark.skipif("not __import__('osil.stacking.render', fromlist=['x']).gl_available()")
+@pytest.mark.skipif("not __import__('osil.stacking.world.render', fromlist=['x']).gl_available()")
 def test_block_letters_land_on_their_blocks():
     """In a rendered demonstration of ``ab``, each block's projected centre has its colour."""
-    from osil.stacking import render
-    from osil.stacking.entities import BLOCK_COLOURS
+    from osil.stacking.world import render
+    from osil.stacking.world.entities import BLOCK_COLOURS
 
     frames = render.lettered_key_frames("ab", seed=0, height=120, width=160)
     assert [f["label"].split(":")[0] for f in frames] == ["start", "stage 1"]

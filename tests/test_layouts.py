@@ -1,4 +1,4 @@
-"""Tests of osil.stacking.layouts: parsing, stages, equivalence, universe and split."""
+"""Tests of osil.stacking.world.layouts: parsing, stages, equivalence, universe and split."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ from math import comb
 
 import pytest
 
-from osil.stacking import layouts as L
-from osil.stacking.layouts import (
+from osil.stacking.world import layouts as L
+from osil.stacking.world.layouts import (
     MAX_BLOCKS,
     MIN_BLOCKS,
     TEST_STAGE_COUNTS,

@@ -14,19 +14,20 @@ import pytest
 import torch
 
 from osil.config import load_config
-from osil.data.hdf5 import Demo as StoredDemo
+from osil.data.hdf5 import StoredDemo
 from osil.data.sampler import PairedSampler
 from osil.particle import budget as PB
-from osil.stacking import evaluation as EV
-from osil.stacking.dataset import layout_of, task_name, task_set
-from osil.stacking.network import (
-    Demo,
+from osil.stacking.data.dataset import layout_of, task_name, task_set
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning import lockstep
+from osil.stacking.learning.network import (
+    DemoBatch,
     StackingNetConfig,
     StackingPolicyNet,
     stage_dropout_frames,
     temporal_dropout_frames,
 )
-from osil.stacking.policy import PairSampler, collate_demos, embed_each
+from osil.stacking.learning.policy import PairSampler, collate_demos, embed_each
 
 
 def _stored(rng, n_blocks: int, stages: int, steps_per_stage: int = 6) -> StoredDemo:
@@ -160,7 +161,7 @@ def test_a_cap_no_smaller_than_any_stage_keeps_the_rule_per_stage_and_the_networ
     # the network's full conditioning reads the cap and the stage ends; without a cap it keeps
     # the paper's count over the whole demonstration
     B, T, N = 2, 40, 3
-    demo = Demo(torch.randn(B, T, N, 3), torch.randn(B, T, 2))
+    demo = DemoBatch(torch.randn(B, T, N, 3), torch.randn(B, T, 2))
     ends = torch.tensor([[9, 19, 39], [29, 39, -1]])
     capped = StackingPolicyNet(StackingNetConfig(D=8, hidden=(16,), dropout_p=0.5,
                                                  max_frames_per_stage=3))
@@ -199,7 +200,7 @@ def test_small_trains_on_every_stage_count_with_the_levers_on():
 
 def _zero_episodes(layout: str, n: int, **kw) -> list[dict]:
     """``n`` episode specs of ``layout`` for a policy that reads no demonstration."""
-    from osil.stacking.layouts import Layout
+    from osil.stacking.world.layouts import Layout
 
     return EV.make_episodes({task_name(Layout.parse(layout)): [None]}, n, seed=0, **kw)
 
@@ -208,19 +209,19 @@ def test_the_time_limit_travels_with_each_episode_through_a_pooled_environment()
     """A do-nothing policy times out at exactly its episode's limit, whatever limit the
     environment (reused: one slot, one block count) had in the episode before, and a limit above
     the environment's own default is not cut short by the environment's termination."""
-    from osil.stacking.outcomes import Outcome
-    from osil.stacking.task import STEPS_PER_STAGE
+    from osil.stacking.world.outcomes import Outcome
+    from osil.stacking.world.task import STEPS_PER_STAGE
 
     limits = [7, 13, STEPS_PER_STAGE + 5, 7]
     eps = [_zero_episodes("ab", 1, steps_per_stage=k)[0] for k in limits]
-    rows, _ = EV.run_lockstep(EV.ZeroSpec().actor(eps), eps, batch_envs=1)
+    rows, _ = lockstep.run_lockstep(EV.ZeroSpec().actor(eps), eps, batch_envs=1)
     assert [r["steps"] for r in rows] == limits
     assert [r["steps_per_stage"] for r in rows] == limits
     assert {r["outcome"] for r in rows} == {Outcome.RECOVERABLE.value}
     # a full episode gets the limit per stage left; a one-stage episode one stage's
     full = _zero_episodes("abc", 1, steps_per_stage=9)  # 2 stages from stage 0
     one = _zero_episodes("abc", 1, steps_per_stage=9, start_stages=1, one_stage=True)
-    rows, _ = EV.run_lockstep(EV.ZeroSpec().actor(full + one), full + one, batch_envs=1)
+    rows, _ = lockstep.run_lockstep(EV.ZeroSpec().actor(full + one), full + one, batch_envs=1)
     assert [r["steps"] for r in rows] == [18, 9]
     # no limit given: the environment's
     assert _zero_episodes("ab", 1)[0]["steps_per_stage"] == STEPS_PER_STAGE
@@ -233,13 +234,14 @@ def test_the_policies_time_limit_is_in_the_key_and_the_price():
     evaluations) and bounds the priced steps of every episode phase."""
     import dataclasses
 
-    from osil.stacking import experiment as X
+    from osil.stacking.learning import runs
+    from osil.stacking.reports import workload
 
     cfg = load_config("stacking", "small")
     assert cfg.eval_steps_per_stage == 90
     longer = dataclasses.replace(cfg, eval_steps_per_stage=120)
-    assert X.run_key(cfg) != X.run_key(longer)
-    w = {c.eval_steps_per_stage: X.workload(c).dropna(subset=["max_steps"])
+    assert runs.run_key(cfg) != runs.run_key(longer)
+    w = {c.eval_steps_per_stage: workload.workload(c).dropna(subset=["max_steps"])
          for c in (cfg, longer)}
     assert (w[90]["count"].values == w[120]["count"].values).all()
     np.testing.assert_array_equal(w[90]["max_steps"].to_numpy() * 120,
@@ -320,7 +322,7 @@ def test_difference_interval_matches_newcombes_worked_example():
 
 
 def test_the_paper_comparisons_pool_the_stage_counts_they_name():
-    from osil.stacking.report import compare_methods
+    from osil.stacking.reports.tables import compare_methods
 
     rows = []
     for method, wins in [("dagger", {4: 0, 5: 9, 6: 8}), ("final_state", {4: 10, 5: 1, 6: 0}),
@@ -341,13 +343,13 @@ def test_the_paper_comparisons_pool_the_stage_counts_they_name():
 # ------------------------------------------------------------------------------ collection
 
 def test_collection_labels_each_state_once_with_the_labels_of_deciding_it_afresh():
-    from osil.stacking.dataset import _clean_actions, _collect_shard, _Labelling
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import Labelling, _clean_actions, collect_shard
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     shard = {"layout": "ab cd", "seed": 3, "noise_std": 0.1, "count": 2, "max_attempts": 8,
              "bins": (21, 21, 21, 2)}
-    demos = _collect_shard(shard)["ab_cd"]
+    demos = collect_shard(shard)["ab_cd"]
     env = load("ab cd", seed=0)
     policy = ScriptedPolicy.for_env(env)  # noise-free: act() is what labels a state
     for d in demos:
@@ -359,7 +361,7 @@ def test_collection_labels_each_state_once_with_the_labels_of_deciding_it_afresh
         rng = np.random.default_rng(11)
         env = load("ab cd", seed=rng)
         noisy = ScriptedPolicy.for_env(env, noise_std=0.1, rng=rng)
-        runs.append(run_episode(env, _Labelling(noisy) if wrap else noisy, rng))
+        runs.append(run_episode(env, Labelling(noisy) if wrap else noisy, rng))
     np.testing.assert_array_equal(runs[0]["actions"], runs[1]["actions"])
     np.testing.assert_array_equal(runs[0]["observations"]["block_pos"],
                                   runs[1]["observations"]["block_pos"])
@@ -384,7 +386,7 @@ def test_a_source_edited_after_import_is_refused_not_keyed(tmp_path):
         import osil.provenance as P
         assert P.__file__.startswith({str(tmp_path)!r})
         time.sleep(0.05)
-        path = os.path.join({str(pkg)!r}, "stacking", "layouts.py")
+        path = os.path.join({str(pkg)!r}, "stacking", "world", "layouts.py")
         os.utime(path)  # touched after import, as an editor's save
         try:
             P.code_version("stacking_data")

@@ -1,12 +1,12 @@
-"""Tests of osil.stacking.outcomes: support relation, stages and appendix-B.4 classes."""
+"""Tests of osil.stacking.world.outcomes: support relation, stages and appendix-B.4 classes."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from osil.stacking.layouts import Layout
-from osil.stacking.outcomes import (
+from osil.stacking.world.layouts import Layout
+from osil.stacking.world.outcomes import (
     DEFAULT_GEOMETRY,
     ON_TABLE,
     UNSUPPORTED,

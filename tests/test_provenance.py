@@ -17,9 +17,11 @@ import torch
 
 from osil.config import load_config
 from osil.provenance import code_version, source_fingerprint, state_digest
-from osil.stacking import dataset as D
-from osil.stacking import evaluation as EV
-from osil.stacking import experiment as X
+from osil.stacking.data import dataset as D
+from osil.stacking.data import splits
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning import experiment, training
+from osil.stacking.learning.runs import Run
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -28,7 +30,10 @@ _PATHS_SCRIPT = """
 import json, torch
 from osil.config import load_config
 from osil.particle import experiment as P
-from osil.stacking import dataset as D, evaluation as EV, experiment as X
+from osil.stacking.data import dataset as D
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning.runs import Run
+
 dcfg, cfg = load_config("stacking_data", "ci"), load_config("stacking", "ci")
 pcfg = load_config("particle", "ci")
 net = torch.nn.Linear(2, 2)
@@ -36,10 +41,10 @@ torch.nn.init.constant_(net.weight, 0.5); torch.nn.init.constant_(net.bias, 0.25
 spec = EV.NetSpec(None, {k: v.detach() for k, v in net.state_dict().items()}, 2, 0)
 print(json.dumps({
     "dataset": str(D.dataset_path(dcfg, "train")),
-    "checkpoint": str(X.checkpoint_path(cfg, "dagger", 1)),
-    "rollouts": str(X.rollouts_path(cfg, "dagger", 1, net)),
-    "evaluation": str(X.evaluation_path(cfg, "bc", spec, 2)),
-    "demo evaluation": str(X.evaluation_path(cfg, "demo", EV.ScriptedSpec(0.1), 2)),
+    "checkpoint": str(Run.of(cfg).checkpoint_path("dagger", 1)),
+    "rollouts": str(Run.of(cfg).rollouts_path("dagger", 1, net)),
+    "evaluation": str(Run.of(cfg).evaluation_path("bc", spec, 2)),
+    "demo evaluation": str(Run.of(cfg).evaluation_path("demo", EV.ScriptedSpec(0.1), 2)),
     "particle data": str(P.dataset_paths(pcfg, 2)["train"]),
     "particle checkpoint": str(P.checkpoint_path(pcfg, "plain_lstm", 2)),
 }))
@@ -73,24 +78,24 @@ def test_an_edited_tolerance_or_time_limit_moves_every_cache_and_a_comment_moves
     (steps per stage) gives every cached artefact a new key, so nothing made before is reused;
     editing only a comment or docstring keeps every key."""
     cache = tmp_path / "cache"
-    base = _cache_paths(_copy_with(tmp_path, "base", "stacking/outcomes.py",
+    base = _cache_paths(_copy_with(tmp_path, "base", "stacking/world/outcomes.py",
                                    lambda s: s + "\n"), cache)
     tolerance = _cache_paths(_copy_with(
-        tmp_path, "tol", "stacking/outcomes.py",
+        tmp_path, "tol", "stacking/world/outcomes.py",
         lambda s: re.sub(r"^Z_TOL_FRACTION = .*$", "Z_TOL_FRACTION = 0.25", s, flags=re.M)),
         cache)
     steps = _cache_paths(_copy_with(
-        tmp_path, "steps", "stacking/task.py",
+        tmp_path, "steps", "stacking/world/task.py",
         lambda s: re.sub(r"^STEPS_PER_STAGE = .*$", "STEPS_PER_STAGE = 100", s, flags=re.M)),
         cache)
     runner = _cache_paths(_copy_with(
-        tmp_path, "runner", "stacking/evaluation.py",
+        tmp_path, "runner", "stacking/learning/lockstep.py",
         lambda s: s.replace("_MIX_STREAM = 7", "_MIX_STREAM = 8")), cache)
     demonstrator = _cache_paths(_copy_with(
-        tmp_path, "demonstrator", "stacking/demonstrator.py",
+        tmp_path, "demonstrator", "stacking/world/demonstrator.py",
         lambda s: s.replace("gain: float = 0.6", "gain: float = 0.5")), cache)
     comment = _cache_paths(_copy_with(
-        tmp_path, "comment", "stacking/outcomes.py",
+        tmp_path, "comment", "stacking/world/outcomes.py",
         lambda s: s.replace('"""', '"""Edited docstring. ', 1) + "\n# a new comment\n"), cache)
     stacking = ("dataset", "checkpoint", "rollouts", "evaluation", "demo evaluation")
     for what in stacking:
@@ -125,14 +130,14 @@ def test_training_and_evaluation_refuse_data_that_is_not_the_configs():
     """Their caches are keyed by the config's data: data built otherwise is refused, not
     trained on under that key."""
     cfg = load_config("stacking", "ci")
-    data = X.StackingData({}, {}, {}, load_config("stacking_data", "ci"))
-    for call in (lambda: X.evaluate_demo(cfg, data, progress=False),
-                 lambda: X.train_method(cfg, "bc", data, progress=False),
-                 lambda: X.evaluate_method(cfg, "bc", torch.nn.Linear(1, 1), data)):
+    data = splits.StackingData({}, {}, {}, load_config("stacking_data", "ci"))
+    for call in (lambda: experiment.evaluate_scripted(cfg, data, progress=False),
+                 lambda: training.train_method(cfg, "bc", data, progress=False),
+                 lambda: experiment.evaluate_method(cfg, "bc", torch.nn.Linear(1, 1), data)):
         with pytest.raises(ValueError, match="not the dataset of the config"):
             call()
-    assert X.data_identity(cfg)["tasks"] == sorted(
-        D.task_name(lay) for ls in X.task_layouts(cfg).values() for lay in ls)
+    assert splits.data_identity(cfg)["tasks"] == sorted(
+        D.task_name(lay) for ls in splits.task_layouts(cfg).values() for lay in ls)
 
 
 def test_source_fingerprint_ignores_comments_docstrings_and_layout():
@@ -166,12 +171,12 @@ def test_weights_with_the_same_sum_have_different_digests_and_evaluations():
     assert state_digest(a) != state_digest(b)
     assert state_digest(a) == state_digest({"w": w.clone()})
     spec_a, spec_b = EV.NetSpec(None, a, 2, 0), EV.NetSpec(None, b, 2, 0)
-    assert X.evaluation_path(cfg, "bc", spec_a, 2) != X.evaluation_path(cfg, "bc", spec_b, 2)
-    assert X.evaluation_path(cfg, "bc", spec_a, 2) != X.evaluation_path(cfg, "bc", spec_a, 3)
+    assert Run.of(cfg).evaluation_path("bc", spec_a, 2) != Run.of(cfg).evaluation_path("bc", spec_b, 2)
+    assert Run.of(cfg).evaluation_path("bc", spec_a, 2) != Run.of(cfg).evaluation_path("bc", spec_a, 3)
     other_seed = EV.NetSpec(None, a, 2, 1)
-    assert X.evaluation_path(cfg, "bc", spec_a, 2) != X.evaluation_path(cfg, "bc", other_seed, 2)
+    assert Run.of(cfg).evaluation_path("bc", spec_a, 2) != Run.of(cfg).evaluation_path("bc", other_seed, 2)
     nets = [torch.nn.Linear(2, 2) for _ in range(2)]
-    assert X.rollouts_path(cfg, "dagger", 1, nets[0]) != X.rollouts_path(cfg, "dagger", 1, nets[1])
+    assert Run.of(cfg).rollouts_path("dagger", 1, nets[0]) != Run.of(cfg).rollouts_path("dagger", 1, nets[1])
 
 
 def test_speed_settings_are_in_no_key_and_training_threads_are():
@@ -182,8 +187,8 @@ def test_speed_settings_are_in_no_key_and_training_threads_are():
 
     cfg = load_config("stacking", "ci")
     fast = dataclasses.replace(cfg, eval_workers=4, batch_envs=3)
-    assert X.run_dir(cfg) == X.run_dir(fast)
-    assert X.run_dir(cfg) != X.run_dir(dataclasses.replace(cfg, torch_threads=2))
+    assert Run.of(cfg).folder() == Run.of(fast).folder()
+    assert Run.of(cfg).folder() != Run.of(dataclasses.replace(cfg, torch_threads=2)).folder()
     from osil.particle import experiment as P
 
     pcfg = load_config("particle", "ci")
@@ -197,8 +202,8 @@ def test_speed_settings_are_in_no_key_and_training_threads_are():
 # ------------------------------------------------------------------ workers and lockstep batches
 
 def _layout_demos(layout: str, n: int) -> list:
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     out = []
     for seed in range(n):
@@ -218,8 +223,8 @@ def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch(head)
     this catches: one dropout generator per worker's chunk (the chunks differ with the number
     of workers), and float32 acting, whose rounding depends on the batch (the l2 head's actions
     moved by up to ~3e-4 within an episode between 1 and 8 environments)."""
-    from osil.stacking.network import StackingNetConfig
-    from osil.stacking.policy import PairSampler, build_net, loss_fn, make_batch_fn
+    from osil.stacking.learning.network import StackingNetConfig
+    from osil.stacking.learning.policy import PairSampler, build_net, loss_fn, make_batch_fn
     from osil.train import Trainer
 
     demos = {"ab_c": _layout_demos("ab c", 2), "a_bc": _layout_demos("a bc", 2),
@@ -261,7 +266,7 @@ def test_a_dagger_run_is_the_same_on_any_number_of_evaluation_workers(tmp_path, 
     for workers, batch in ((1, 8), (2, 3)):
         monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / f"w{workers}"))
         cfg = dataclasses.replace(base, eval_workers=workers, batch_envs=batch)
-        res = X.train_method(cfg, "dagger", progress=False)
+        res = training.train_method(cfg, "dagger", progress=False)
         out[workers] = (res.history, res.dagger_rows[0], state_digest(res.net))
     (h1, r1, d1), (h2, r2, d2) = out[1], out[2]
     assert h1["loss"].tolist() == h2["loss"].tolist()

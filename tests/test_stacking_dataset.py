@@ -5,7 +5,7 @@ import pytest
 
 from osil.config import load_config
 from osil.data.hdf5 import SchemaError
-from osil.stacking import dataset as D
+from osil.stacking.data import dataset as D
 
 
 @pytest.fixture
@@ -44,7 +44,7 @@ def test_collected_demonstrations_and_resume(cfg, monkeypatch, tmp_path):
 
     # a killed collection resumes: nothing lost, nothing duplicated, same demonstrations
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "second"))
-    real = D._collect_shard
+    real = D.collect_shard
     calls = []
 
     def dying(shard):
@@ -53,7 +53,7 @@ def test_collected_demonstrations_and_resume(cfg, monkeypatch, tmp_path):
             raise KeyboardInterrupt("killed")
         return real(shard)
 
-    monkeypatch.setattr(D, "_collect_shard", dying)
+    monkeypatch.setattr(D, "collect_shard", dying)
     with pytest.raises(KeyboardInterrupt):
         D.get_dataset(cfg, "train", progress=False)
     shard_dir = D.dataset_path(cfg, "train").with_name("train.h5.shards")
@@ -64,10 +64,10 @@ def test_collected_demonstrations_and_resume(cfg, monkeypatch, tmp_path):
         redone.append(shard["seed"])
         return real(shard)
 
-    monkeypatch.setattr(D, "_collect_shard", counting)
+    monkeypatch.setattr(D, "collect_shard", counting)
     resumed = D.load_dataset(cfg, "train", progress=False)
     # only the two shards that had not finished ran again (the killed one and the one after)
-    assert sorted(redone) == sorted(s["seed"] for s in D._shards(cfg, "train")[2:])
+    assert sorted(redone) == sorted(s["seed"] for s in D.collection_shards(cfg, "train")[2:])
     for task in clean:
         assert len(resumed[task]) == len(clean[task])
         for a, b in zip(clean[task], resumed[task]):
@@ -102,13 +102,13 @@ def test_a_change_of_the_collecting_code_moves_datasets_and_policies(monkeypatch
     policies' key holds the dataset's key: new collection code recollects and retrains instead
     of reusing old demonstrations (tests/test_provenance.py edits the real source)."""
     from osil import provenance
-    from osil.stacking import experiment as X
+    from osil.stacking.learning.runs import Run
 
     dcfg, pcfg = load_config("stacking_data", "ci"), load_config("stacking", "ci")
-    before = D.dataset_path(dcfg, "train"), X.run_dir(pcfg)
+    before = D.dataset_path(dcfg, "train"), Run.of(pcfg).folder()
     assert D.data_key(dcfg)["code"] == provenance.code_version("stacking_data")
     real = provenance.code_version
     monkeypatch.setattr(D, "code_version",
                         lambda kind: "edited" if kind == "stacking_data" else real(kind))
-    after = D.dataset_path(dcfg, "train"), X.run_dir(pcfg)
+    after = D.dataset_path(dcfg, "train"), Run.of(pcfg).folder()
     assert after[0] != before[0] and after[1] != before[1]

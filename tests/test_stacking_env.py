@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import osil.stacking  # noqa: F401  (sets MUJOCO_GL before dm_control is imported)
-from osil.stacking import actions, entities, render
-from osil.stacking import task as task_lib
-from osil.stacking.layouts import LayoutError
+from osil.stacking.world import actions, entities, render
+from osil.stacking.world import task as task_lib
+from osil.stacking.world.layouts import LayoutError
 
 LAYOUTS = {2: "ab", 5: "abc de", 10: "abc de fgh ij"}
 OBS_KEYS = {"block_rel", "gripper_state", "block_pos", "block_quat", "gripper_pos"}

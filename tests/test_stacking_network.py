@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from osil.nn.weightnorm import WNConv1d, WNLinear, data_dependent_init, weightnorm_layers
-from osil.stacking.network import (
-    Demo,
+from osil.stacking.learning.network import (
+    DemoBatch,
     DemoEmbedding,
     Observation,
     StackingNetConfig,
@@ -34,7 +34,7 @@ def gen(seed: int) -> torch.Generator:
     return torch.Generator().manual_seed(seed)
 
 
-def make_demo(lengths, nblocks, T=None, N=None, seed=0, fill=0.0) -> Demo:
+def make_demo(lengths, nblocks, T=None, N=None, seed=0, fill=0.0) -> DemoBatch:
     """Random demonstrations with the given lengths / block counts, padded to (T, N) with
     ``fill`` (NaN-free garbage when nonzero) in the padded entries."""
     g = gen(seed)
@@ -48,7 +48,7 @@ def make_demo(lengths, nblocks, T=None, N=None, seed=0, fill=0.0) -> Demo:
         robot[b, :L] = torch.randn(L, 2, generator=g)
     mask = torch.arange(T)[None] < torch.tensor(lengths)[:, None]
     block_mask = torch.arange(N)[None] < torch.tensor(nblocks)[:, None]
-    return Demo(blocks, robot, mask, block_mask)
+    return DemoBatch(blocks, robot, mask, block_mask)
 
 
 def make_obs(demo_index, nblocks, N=None, seed=1, fill=0.0) -> Observation:
@@ -62,7 +62,7 @@ def make_obs(demo_index, nblocks, N=None, seed=1, fill=0.0) -> Observation:
     return Observation(blocks, robot)
 
 
-def pad_demo(demo: Demo, T: int, N: int, fill: float) -> Demo:
+def pad_demo(demo: DemoBatch, T: int, N: int, fill: float) -> DemoBatch:
     B, T0, N0, _ = demo.blocks.shape
     blocks = torch.full((B, T, N, 3), fill)
     robot = torch.full((B, T, 2), fill)
@@ -75,7 +75,7 @@ def pad_demo(demo: Demo, T: int, N: int, fill: float) -> Demo:
     blocks[~mask] = fill  # garbage everywhere outside the real steps and blocks
     robot[~mask] = fill
     blocks.masked_fill_(~block_mask[:, None, :, None], fill)
-    return Demo(blocks, robot, mask, block_mask)
+    return DemoBatch(blocks, robot, mask, block_mask)
 
 
 def pad_obs(obs: Observation, N: int, fill: float) -> Observation:
@@ -128,7 +128,7 @@ def test_final_state_and_snapshot_frame_selection():
     blocks = t[None, :, None, None].expand(2, T, N, 3).clone()  # value = time index
     blocks[1] += 100
     robot = t[None, :, None].expand(2, T, 2).clone()
-    demo = Demo(blocks, robot, torch.arange(T)[None] < torch.tensor([9, 5])[:, None])
+    demo = DemoBatch(blocks, robot, torch.arange(T)[None] < torch.tensor([9, 5])[:, None])
     fs = final_state(demo)
     assert fs.blocks.shape == (2, 1, N, 3) and bool(fs.mask.all())
     assert fs.blocks[:, 0, 0, 0].tolist() == [8.0, 104.0]  # last real frame of each
@@ -233,7 +233,7 @@ def test_padding_blocks_and_steps_leaves_outputs_unchanged(padding, separate):
     torch.testing.assert_close(maps_big["final"][..., :N], maps["final"], atol=1e-6, rtol=0)
     assert bool((maps_big["final"][..., N:] == 0).all())
     # the unpadded demo 1 alone gives the same as its row in the mixed batch
-    one = Demo(demo.blocks[1:2, :, :2], demo.robot[1:2], demo.mask[1:2], demo.block_mask[1:2, :2])
+    one = DemoBatch(demo.blocks[1:2, :, :2], demo.robot[1:2], demo.mask[1:2], demo.block_mask[1:2, :2])
     one = select_frames(one, torch.arange(int(one.mask.sum()))[None])  # cut its padding
     i = DEMO_INDEX == 1
     obs1 = Observation(obs.blocks[i, :2], obs.robot[i])
@@ -264,7 +264,7 @@ def test_permuting_block_labels_permutes_attention_and_keeps_action(separate):
     obs = make_obs([0, 0, 1, 1], [n, n])
     idx = torch.tensor([0, 0, 1, 1])
     perm = torch.tensor([3, 0, 4, 1, 2])  # new slot i holds old block perm[i]
-    pdemo = Demo(demo.blocks[:, :, perm], demo.robot, demo.mask, demo.block_mask[:, perm])
+    pdemo = DemoBatch(demo.blocks[:, :, perm], demo.robot, demo.mask, demo.block_mask[:, perm])
     pobs = Observation(obs.blocks[:, perm], obs.robot)
     out = net(net.embed_demo(demo, select=False), obs, idx)
     m = net.attention_maps()
@@ -468,7 +468,7 @@ def test_input_scaling_equals_feeding_scaled_inputs():
     demo = make_demo(LENGTHS, NBLOCKS, seed=20)
     obs = make_obs(DEMO_INDEX.tolist(), NBLOCKS, seed=21)
     rs = torch.tensor([20.0, 1.0])
-    demo2 = Demo(demo.blocks * 10, demo.robot * rs, demo.mask, demo.block_mask)
+    demo2 = DemoBatch(demo.blocks * 10, demo.robot * rs, demo.mask, demo.block_mask)
     obs2 = Observation(obs.blocks * 10, obs.robot * rs)
     a = scaled(demo, obs, DEMO_INDEX, generator=gen(22))
     b = plain(demo2, obs2, DEMO_INDEX, generator=gen(22))

@@ -7,12 +7,14 @@ import pandas as pd
 import pytest
 import torch
 
-from osil.data.hdf5 import Demo as StoredDemo
-from osil.stacking import dagger as DG
-from osil.stacking import evaluation as EV
-from osil.stacking import experiment as X
-from osil.stacking.network import StackingNetConfig
-from osil.stacking.policy import (
+from osil import config
+from osil.data.hdf5 import StoredDemo
+from osil.stacking.data import splits
+from osil.stacking.learning import dagger as DG
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning import experiment, lockstep, training
+from osil.stacking.learning.network import StackingNetConfig
+from osil.stacking.learning.policy import (
     DEMO_EXTRAS,
     DEMO_OBS_KEYS,
     LearnedPolicy,
@@ -24,6 +26,8 @@ from osil.stacking.policy import (
     make_batch_fn,
     policy_view,
 )
+from osil.stacking.learning.runs import Run
+from osil.stacking.reports import tables, workload
 from osil.train import CheckpointError, Trainer, load_checkpoint
 
 SMALL = dict(D=16, heads=2, nbr_heads=2, hidden=(32, 32), action_head="continuous")
@@ -178,22 +182,22 @@ def test_checkpoint_of_another_variant_is_refused(tmp_path, monkeypatch):
     cfg = load_config("stacking", "ci")
     demos = fake_tasks()
     tr = Trainer(net_for(demos), make_batch_fn(PairSampler(demos, 2, 2)), loss_fn, seed=0,
-                 meta=X.model_meta(cfg, "bc", 0), checkpoint_path=tmp_path / "bc.pt",
+                 meta=Run.of(cfg).model_meta("bc", 0), checkpoint_path=tmp_path / "bc.pt",
                  iterations_per_epoch=1)
     tr.fit(1, progress=False)
     with pytest.raises(CheckpointError, match="conditioning"):
-        X.load_policy(cfg, "final_state", tmp_path / "bc.pt")
+        training.load_policy(cfg, "final_state", tmp_path / "bc.pt")
     with pytest.raises(CheckpointError, match="round"):
-        X.load_policy(cfg, "dagger", tmp_path / "bc.pt")
+        training.load_policy(cfg, "dagger", tmp_path / "bc.pt")
 
 
 # ------------------------------------------------------------------------------ environments
 
 def layout_demo(layout="ab c", seed=0):
     """A real scripted demonstration of ``layout`` (noise-free)."""
-    from osil.stacking.dataset import episode_to_demo
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import episode_to_demo
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     env = load(layout, seed=seed)
     ep = run_episode(env, ScriptedPolicy.for_env(env))
@@ -206,7 +210,7 @@ def real_demos():
 
 
 def test_the_policy_view_of_demonstrations_trains_and_acts_the_same(real_demos):
-    """Holding only what the policy reads (as ``X.load_data`` does) changes no batch and no
+    """Holding only what the policy reads (as ``experiment.load_data`` does) changes no batch and no
     action."""
     view = policy_view(real_demos)
     for d in view["ab_c"]:
@@ -257,8 +261,8 @@ def test_stagewise_starts_at_a_stage_and_runs_one(real_demos):
 
 
 def test_dagger_aggregates_labelled_states(real_demos):
-    from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy
-    from osil.stacking.task import load
+    from osil.stacking.world.demonstrator import LABELLER_PARAMS, ScriptedPolicy
+    from osil.stacking.world.task import load
 
     net = net_for(real_demos)
     new, rows = DG.collect_rollouts(net, real_demos, 1, seed=3, copies=2, batch_envs=1)
@@ -282,8 +286,8 @@ def test_dagger_aggregates_labelled_states(real_demos):
 
 @pytest.mark.slow
 def test_the_dagger_labeller_stacks_and_its_motion_label_is_continuous():
-    from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.world.demonstrator import LABELLER_PARAMS, ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     for seed in range(3):  # as a policy (with collection noise) it still stacks
         env = load("ab c", seed=seed)
@@ -342,7 +346,7 @@ def test_config_preprocessing_and_loss_options_reach_the_network():
     cfg = dataclasses.replace(load_config("stacking", "ci"), pos_scale=5.0,
                               robot_scale=(10.0, 1.0), grip_loss="logistic",
                               grip_switch_weight=3.0, attention_init_scale=2.0)
-    nc = X.net_config(cfg, "dagger")
+    nc = Run.of(cfg).net_config("dagger")
     assert (nc.pos_scale, nc.robot_scale, nc.grip_loss) == (5.0, (10.0, 1.0), "logistic")
     assert (nc.grip_switch_weight, nc.attention_init_scale) == (3.0, 2.0)
 
@@ -369,7 +373,7 @@ def test_training_groups_keep_a_shared_pretraining_together():
                "snapshot_bc", "final_state_bc"]
     cfg = load_config("stacking", "small", methods=methods)
     for n in (1, 2, 3, 10):
-        groups = X.training_groups(cfg, methods, n)
+        groups = experiment.training_groups(cfg, methods, n)
         assert sorted(m for g in groups for m in g) == sorted(methods)  # each exactly once
         assert len(groups) == min(n, 4)  # 4 runs for 8 methods: a DAgger run's BC shares it
         for bc, dagger in [("bc", "dagger"), ("snapshot_bc", "snapshot"),
@@ -378,31 +382,31 @@ def test_training_groups_keep_a_shared_pretraining_together():
             (g,) = [g for g in groups if bc in g]
             assert dagger in g and g.index(bc) < g.index(dagger)
     # the heads differ, so bc_continuous is its own run with its own files
-    assert X.net_config(cfg, "bc_continuous").action_head == "continuous"
-    assert X.net_config(cfg, "bc").action_head == cfg.action_head == "discrete"
-    paths = {m: X.checkpoint_path(cfg, m, 0) for m in [*methods, "bc_discrete"]}
+    assert Run.of(cfg).net_config("bc_continuous").action_head == "continuous"
+    assert Run.of(cfg).net_config("bc").action_head == cfg.action_head == "discrete"
+    paths = {m: Run.of(cfg).checkpoint_path(m, 0) for m in [*methods, "bc_discrete"]}
     assert paths["bc"] == paths["dagger"] and paths["snapshot_bc"] == paths["snapshot"]
     assert paths["bc_continuous"] == paths["dagger_continuous"] != paths["bc"]
     assert paths["bc_discrete"] == paths["bc"]  # the default head's pinned name: the same run
     assert len(set(paths.values())) == 4
     with pytest.raises(ValueError, match="unknown method"):
-        X.run(cfg, methods=["bc", "dagr"])
+        experiment.run(cfg, methods=["bc", "dagr"])
 
 
 def test_max_stages_keeps_only_the_short_tasks(monkeypatch):
     import dataclasses
 
     from osil.config import load_config
-    from osil.stacking.dataset import layouts_for, task_name
+    from osil.stacking.data.dataset import layouts_for, task_name
 
     cfg = load_config("stacking", "ci")
     lays = layouts_for(load_config("stacking_data", cfg.data_scale))
     stages = {task_name(lay): len(lay.stages) for split in lays.values() for lay in split}
     assert set(stages.values()) == {1, 2}
     fake = lambda dcfg, split, progress=True, **keys: dict.fromkeys(stages, [])  # noqa: E731
-    monkeypatch.setattr(X, "load_dataset", fake)
-    assert set(X.load_data(cfg).heldout) == set(stages)
-    short = X.load_data(dataclasses.replace(cfg, max_stages=1))
+    monkeypatch.setattr(splits, "load_dataset", fake)
+    assert set(experiment.load_data(cfg).heldout) == set(stages)
+    short = experiment.load_data(dataclasses.replace(cfg, max_stages=1))
     assert set(short.heldout) == set(short.train) == {t for t, s in stages.items() if s == 1}
     assert set(short.split_of.values()) == {"train"}  # the ci test tasks all have 2 stages
     with pytest.raises(ValueError, match="max_stages must be >= 1"):
@@ -422,15 +426,15 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
 
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, dagger_rounds=2,
                               eval_dagger_rounds=True, round_eval_episodes_per_task=1)
-    groups = X.training_groups(cfg, list(cfg.methods), 2)
-    assert sorted(X._parent_jobs(cfg, groups)) == [
+    groups = experiment.training_groups(cfg, list(cfg.methods), 2)
+    assert sorted(experiment._parent_jobs(cfg, groups)) == [
         ("bc", 0), ("dagger", 1), ("final_state", 1), ("snapshot", 1)]
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
     results = {}
     for n in (1, 2):
         for d in (tmp_path / "cache" / "stacking" / "policies").glob("*"):
             shutil.rmtree(d)  # keep the collected data, retrain every policy
-        results[n] = X.run(dataclasses.replace(cfg, train_workers=n), progress=False)
+        results[n] = experiment.run(dataclasses.replace(cfg, train_workers=n), progress=False)
     cols = ["method", "task", "episode", "split", "stages", "outcome", "success", "steps"]
     ev = {n: r.evaluations[cols].sort_values(cols[:3]).reset_index(drop=True)
           for n, r in results.items()}
@@ -443,17 +447,17 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
         np.testing.assert_allclose(results[1].trained[m].history["loss"],
                                    results[2].trained[m].history["loss"], rtol=1e-6)
     _check_workload(cfg, results[1])
-    data = X.load_data(cfg, progress=False)  # holds only what the policies read
+    data = experiment.load_data(cfg, progress=False)  # holds only what the policies read
     for part in (data.train, data.heldout):
         d = next(iter(part.values()))[0]
         assert tuple(d.obs) == DEMO_OBS_KEYS and tuple(d.extras) == DEMO_EXTRAS
 
 
 def _check_workload(cfg, res):
-    """``X.workload`` counts what ``X.run`` did: episodes per evaluation (their steps within
+    """``workload.workload`` counts what ``experiment.run`` did: episodes per evaluation (their steps within
     the bound), iterations, rollouts (their steps within the bound) and stage-wise episodes per
     training run, which methods get earlier-round evaluations and how many episodes."""
-    w = X.workload(cfg).set_index(["phase", "item", "unit"])
+    w = workload.workload(cfg).set_index(["phase", "item", "unit"])
     ev = res.evaluations
     # every episode ran under the config's time limit (evaluations and DAgger rollouts)
     sps = cfg.eval_steps_per_stage
@@ -466,9 +470,9 @@ def _check_workload(cfg, res):
         assert g["steps"].sum() <= w.loc[("evaluation", m, "episodes"), "max_steps"], m
     assert set(ev["method"]) == set(w.loc["evaluation"].index.get_level_values("item"))
     for m, tr in res.trained.items():
-        stem = X._stem(cfg, m)
-        if X.rounds_of(cfg, m) < max(X.rounds_of(cfg, o) for o in res.trained
-                                     if X._stem(cfg, o) == stem):
+        stem = Run.of(cfg).stem(m)
+        if Run.of(cfg).rounds_of(m) < max(Run.of(cfg).rounds_of(o) for o in res.trained
+                                     if Run.of(cfg).stem(o) == stem):
             continue  # the BC method of a shared run: its history stops at round 0
         h = tr.history
         assert h["iteration"].max() == w.loc[("training", stem, "iterations"), "count"], m
@@ -480,12 +484,12 @@ def _check_workload(cfg, res):
         cols = [c for c in h.columns if c.startswith("stage") and c.endswith("_episodes")]
         assert h[cols].fillna(0).to_numpy().sum() == w.loc[
             ("stage-wise", stem, "one-stage episodes"), "count"], m
-    later = {m for m in res.trained if cfg.eval_dagger_rounds and X.rounds_of(cfg, m) > 1}
+    later = {m for m in res.trained if cfg.eval_dagger_rounds and Run.of(cfg).rounds_of(m) > 1}
     assert set(w.loc["earlier rounds"].index.get_level_values("item")
                if "earlier rounds" in w.index else []) == later
     if res.rounds is not None and len(res.rounds):
         for m, g in res.rounds.groupby("method"):
-            last = X.rounds_of(cfg, m)
+            last = Run.of(cfg).rounds_of(m)
             between = g[(g["round"] > 0) & (g["round"] < last)]
             n = w.loc[("earlier rounds", m, "episodes"), "count"] if last > 1 else 0
             assert len(between) == n, m
@@ -499,7 +503,7 @@ def test_tables_beside_the_paper_carry_intervals_and_counts():
             for split in ("train", "test") for s in (1, 2) for m in ("bc", "final_state")
             for _ in range(7 + 3 * s)]
     evals = pd.DataFrame(rows)
-    t = X.beside_paper(evals, "train")
+    t = tables.beside_paper(evals, "train")
     assert list(t.index) == [1, 2]
     for m in ("bc", "final_state"):
         for s in (1, 2):
@@ -517,7 +521,7 @@ def test_the_readers_tables_hold_one_cell_per_method_and_stage_count():
     """Tables 3-4 as written to figures/: the paper's names, one 'rate [lo, hi] (n=...)' cell
     per method and stage count beside the paper's number, '-' where the paper has none."""
     from osil.plotting import rate_cell
-    from osil.stacking.report import paper_table
+    from osil.stacking.reports.tables import paper_table
 
     rng = np.random.default_rng(1)
     rows = [{"split": "test", "stages": s, "method": m, "success": bool(rng.random() < 0.5)}
@@ -556,18 +560,18 @@ def test_a_changed_labeller_or_beta_renames_the_dagger_rounds_but_keeps_the_bc_p
     import dataclasses
 
     from osil.config import load_config
-    from osil.stacking import demonstrator
+    from osil.stacking.world import demonstrator
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path))
     cfg = load_config("stacking", "ci")
-    before = [X.checkpoint_path(cfg, "dagger", r) for r in (0, 1)]
-    assert "_lab" not in before[0].name and f"_lab{X.labeller_tag(cfg)}" in before[1].name
-    other_beta = [X.checkpoint_path(dataclasses.replace(cfg, dagger_beta=0.0), "dagger", r)
+    before = [Run.of(cfg).checkpoint_path("dagger", r) for r in (0, 1)]
+    assert "_lab" not in before[0].name and f"_lab{Run.of(cfg).labeller_tag()}" in before[1].name
+    other_beta = [Run.of(dataclasses.replace(cfg, dagger_beta=0.0)).checkpoint_path("dagger", r)
                   for r in (0, 1)]
     assert other_beta[0] == before[0] and other_beta[1] != before[1]
     monkeypatch.setattr(demonstrator, "LABELLER_PARAMS",
                         dataclasses.replace(demonstrator.LABELLER_PARAMS, align_tol=0.02))
-    after = [X.checkpoint_path(cfg, "dagger", r) for r in (0, 1)]
+    after = [Run.of(cfg).checkpoint_path("dagger", r) for r in (0, 1)]
     assert after[0] == before[0] and after[1] != before[1]
 
 
@@ -591,25 +595,25 @@ def test_with_a_weight_average_the_policy_that_acts_is_the_average(tmp_path, mon
     import dataclasses
 
     from osil.config import load_config
-    from osil.stacking import dagger as DG
+    from osil.stacking.learning import dagger as DG
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, ema_decay=0.9,
                               stagewise_every_epochs=0)
-    assert X.run_dir(cfg) != X.run_dir(dataclasses.replace(cfg, ema_decay=0.0))
+    assert Run.of(cfg).folder() != Run.of(dataclasses.replace(cfg, ema_decay=0.0)).folder()
     rolled = []
     real = DG.collect_rollouts
     monkeypatch.setattr(DG, "collect_rollouts",
                         lambda net, *a, **k: rolled.append(net) or real(net, *a, **k))
-    res = X.train_method(cfg, "final_state", progress=False)
-    payload = load_checkpoint(X.checkpoint_path(cfg, "final_state", 1))
+    res = training.train_method(cfg, "final_state", progress=False)
+    payload = load_checkpoint(Run.of(cfg).checkpoint_path("final_state", 1))
     for k, v in res.net.state_dict().items():
         torch.testing.assert_close(v, payload["ema"][k], rtol=0, atol=0)
     assert any(not torch.equal(payload["ema"][k], payload["model"][k]) for k in payload["ema"])
-    r0 = load_checkpoint(X.checkpoint_path(cfg, "final_state", 0))
+    r0 = load_checkpoint(Run.of(cfg).checkpoint_path("final_state", 0))
     for k, v in rolled[0].state_dict().items():  # round 1 rolled out round 0's average
         torch.testing.assert_close(v, r0["ema"][k], rtol=0, atol=0)
-    loaded = X.load_policy(cfg, "final_state")
+    loaded = training.load_policy(cfg, "final_state")
     for k, v in loaded.state_dict().items():
         torch.testing.assert_close(v, payload["ema"][k], rtol=0, atol=0)
 
@@ -621,19 +625,19 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     from osil.config import load_config
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
-    assert X.bc_partner("dagger") == "bc" and X.bc_partner("dagger_discrete") == "bc_discrete"
-    assert X.bc_partner("dagger_continuous") == "bc_continuous"
-    assert X.bc_partner("snapshot") == "snapshot_bc"
+    assert experiment.bc_partner("dagger") == "bc" and experiment.bc_partner("dagger_discrete") == "bc_discrete"
+    assert experiment.bc_partner("dagger_continuous") == "bc_continuous"
+    assert experiment.bc_partner("snapshot") == "snapshot_bc"
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
                               dagger_rounds=2, stagewise_every_epochs=1, bc_iterations=25,
                               round_eval_episodes_per_task=1, eval_dagger_rounds=True,
                               methods=("final_state_bc", "final_state"))  # 25: a short epoch
-    res = X.run(cfg, progress=False)
+    res = experiment.run(cfg, progress=False)
     r = res.rounds
     assert sorted(r["round"].unique()) == [0, 1, 2] and set(r["method"]) == {"final_state"}
     # without the earlier rounds' evaluations: round 0 (the BC partner) and the last round only
-    off = X.by_round(dataclasses.replace(cfg, eval_dagger_rounds=False), res.evaluations,
-                     X.load_data(cfg, progress=False), progress=False)
+    off = experiment.by_round(dataclasses.replace(cfg, eval_dagger_rounds=False), res.evaluations,
+                     experiment.load_data(cfg, progress=False), progress=False)
     assert sorted(off["round"].unique()) == [0, 2]
     cols = ["task", "episode", "outcome", "success", "steps", "stages_completed"]
     ev = res.evaluations
@@ -644,11 +648,11 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
         r[r["round"] == 2][cols].reset_index(drop=True),
         ev[ev["method"] == "final_state"][cols].reset_index(drop=True))
     # round 1 evaluated afresh (not read back from the cache that by_round filled)
-    one = X.load_policy(cfg, "final_state", X.checkpoint_path(cfg, "final_state", 1), round_=1)
-    data = X.load_data(cfg, progress=False)
-    spec = EV.NetSpec.from_net(one, cfg.ensemble, X.seed_for(cfg.seed, "final_state", "ensemble"))
-    assert X.evaluation_path(cfg, "final_state", spec, 1).exists()  # of round 1's own weights
-    again = EV.evaluate(spec, data.heldout, 1, X.seed_for(cfg.seed, "evaluation"), data.split_of,
+    one = training.load_policy(cfg, "final_state", Run.of(cfg).checkpoint_path("final_state", 1), round_=1)
+    data = experiment.load_data(cfg, progress=False)
+    spec = EV.NetSpec.from_net(one, cfg.ensemble, config.seed_for(cfg.seed, "final_state", "ensemble"))
+    assert Run.of(cfg).evaluation_path("final_state", spec, 1).exists()  # of round 1's own weights
+    again = EV.evaluate(spec, data.heldout, 1, config.seed_for(cfg.seed, "evaluation"), data.split_of,
                         batch_envs=3, steps_per_stage=cfg.eval_steps_per_stage)
     pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
                                   again[cols].reset_index(drop=True))
@@ -656,7 +660,7 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     # eval_episodes_per_task
     per_task = r.groupby(["round", "task"]).size()
     assert (per_task[1] == 1).all()
-    final = X.eval_episodes(cfg, data)  # eval_episodes_per_task, raised to fill each cell
+    final = experiment.eval_episodes(cfg, data)  # eval_episodes_per_task, raised to fill each cell
     assert per_task[2].to_dict() == final and max(final.values()) > cfg.eval_episodes_per_task
     cells = r[r["round"] == 2].groupby(["split", "stages"]).size()
     assert (cells >= cfg.eval_min_episodes_per_cell).all()
@@ -677,7 +681,7 @@ def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_onc
     evals = pd.DataFrame(rows)
     evals["outcome"] = np.where(evals["success"], "success", "recoverable failure")
     cfg = load_config("stacking", "small")  # action_head = discrete: bc == bc_discrete
-    t = X.head_comparison(cfg, evals).reset_index()
+    t = tables.head_comparison(cfg, evals).reset_index()
     assert sorted(zip(t["algorithm"], t["head"])) == [("BC", "CE"), ("BC", "l2"),
                                                        ("DAGGER", "CE"), ("DAGGER", "l2")]
     got = t.set_index(["algorithm", "head"])["success"]
@@ -687,7 +691,7 @@ def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_onc
     assert (t["episodes"] == 6).all()
     # with the l2 default, bc is the l2 policy and bc_continuous the same one again
     l2 = dataclasses.replace(cfg, action_head="continuous")
-    t2 = X.head_comparison(l2, evals[evals["method"].isin(["bc", "bc_continuous"])]).reset_index()
+    t2 = tables.head_comparison(l2, evals[evals["method"].isin(["bc", "bc_continuous"])]).reset_index()
     assert list(zip(t2["algorithm"], t2["head"])) == [("BC", "l2")]
 
 
@@ -699,37 +703,37 @@ def test_resolve_methods_keeps_the_head_comparison_whichever_head_is_the_default
     cfg = load_config("stacking", "small", methods=[
         "bc", "dagger", "snapshot", "final_state", "bc_continuous", "dagger_continuous"])
     assert cfg.action_head == "discrete"
-    assert X.resolve_methods(cfg, cfg.methods) == list(cfg.methods)  # nothing to swap
+    assert experiment.resolve_methods(cfg, cfg.methods) == list(cfg.methods)  # nothing to swap
     l2 = dataclasses.replace(cfg, action_head="continuous")
-    got = X.resolve_methods(l2, cfg.methods)
+    got = experiment.resolve_methods(l2, cfg.methods)
     # bc / dagger are the l2 policies now: the comparison takes the CE ones
     assert "bc_continuous" not in got and "dagger_continuous" not in got
     assert "bc_discrete" in got and "dagger_discrete" in got
     assert len(got) == len(cfg.methods)
-    paths = {X.checkpoint_path(l2, m, X.rounds_of(l2, m)) for m in got}
+    paths = {Run.of(l2).checkpoint_path(m, Run.of(l2).rounds_of(m)) for m in got}
     assert len(paths) == len(got)  # every listed method is a policy of its own
     # a pinned method without its partner is kept; duplicates go; unknown names are refused
-    assert X.resolve_methods(l2, ["bc_continuous", "dagger", "dagger"]) == [
+    assert experiment.resolve_methods(l2, ["bc_continuous", "dagger", "dagger"]) == [
         "bc_continuous", "dagger"]
     with pytest.raises(ValueError, match="unknown method"):
-        X.resolve_methods(cfg, ["bc", "daggre"])
+        experiment.resolve_methods(cfg, ["bc", "daggre"])
 
 
 def test_an_environment_serves_every_layout_of_its_block_count_with_the_same_episodes(
         monkeypatch):
     """Lockstep slots reuse a finished environment for the next episode with as many blocks
     (StackingTask.set_layout): every episode comes out as in a fresh environment."""
-    from osil.stacking.task import load
+    from osil.stacking.world.task import load
 
     demos = {"ab_c": [layout_demo("ab c", 0)], "a_bc": [layout_demo("a bc", 0)],
              "abc": [layout_demo("abc", 0)], "ab": [layout_demo("ab", 0)]}
     eps = EV.make_episodes(demos, 2, seed=3)  # a_bc x2, ab x2, ab_c x2, abc x2
     built = []
-    real_new_env = EV._new_env
-    monkeypatch.setattr(EV, "_new_env", lambda lay, *a: built.append(lay) or real_new_env(lay, *a))
+    real_new_env = lockstep._new_env
+    monkeypatch.setattr(lockstep, "_new_env", lambda lay, *a: built.append(lay) or real_new_env(lay, *a))
     pooled, _ = EV.run_episodes(EV.ScriptedSpec(0.1), eps, batch_envs=2)
     assert sorted(built) == ["a bc", "a bc", "ab", "ab"]  # ab c and abc reused a bc's two
-    monkeypatch.setattr(EV, "_new_env", real_new_env)
+    monkeypatch.setattr(lockstep, "_new_env", real_new_env)
     fresh = [EV.run_episodes(EV.ScriptedSpec(0.1), [ep], batch_envs=1)[0][0] for ep in eps]
     key = ["task", "episode", "outcome", "success", "steps", "stages_completed", "stage_ends"]
     assert [[r[k] for k in key] for r in pooled] == [[r[k] for k in key] for r in fresh]

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 
 from osil.data import collect as C
-from osil.data.hdf5 import SCHEMA_VERSION, Demo, DemoFile, SchemaError, write_demos
+from osil.data.hdf5 import SCHEMA_VERSION, DemoFile, SchemaError, StoredDemo, write_demos
 from osil.data.sampler import PairedSampler
 
 
 def _demo(rng, T=6, k=0):
-    return Demo(obs={"x": rng.normal(size=(T + 1, 3)).astype(np.float32),
+    return StoredDemo(obs={"x": rng.normal(size=(T + 1, 3)).astype(np.float32),
                      "y": rng.normal(size=(T + 1, 2, 2)).astype(np.float32)},
                 actions=rng.normal(size=(T, 2)).astype(np.float32),
                 extras={"stage_ends": np.array([2, T], np.int32)},
@@ -72,7 +72,7 @@ def test_wrong_family_and_missing_file(tmp_path, rng):
 
 def test_frames_must_match_actions(rng):
     with pytest.raises(ValueError, match="T \\+ 1 observations"):
-        Demo(obs={"x": np.zeros((3, 1))}, actions=np.zeros((3, 1)))
+        StoredDemo(obs={"x": np.zeros((3, 1))}, actions=np.zeros((3, 1)))
 
 
 def test_failed_write_keeps_the_old_file(tmp_path, rng):
@@ -283,7 +283,7 @@ def test_sampler_needs_two_demos(rng):
 
 def test_paired_sampler_with_extras_and_padding(rng):
     demos = {"a": [_demo(rng, T=5, k=i) for i in range(2)]}
-    wide = Demo(obs={"x": np.ones((8, 3), np.float32), "y": np.ones((8, 4, 2), np.float32)},
+    wide = StoredDemo(obs={"x": np.ones((8, 3), np.float32), "y": np.ones((8, 4, 2), np.float32)},
                 actions=np.full((7, 2), 9.0, np.float32), attrs={"seed": 99})
     s = PairedSampler(demos, 64, 2, np.random.default_rng(0), extra={"a": [wide]}, pad=True)
     b = s.sample()

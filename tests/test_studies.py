@@ -1,4 +1,4 @@
-"""Studies of trained stacking policies (osil.stacking.studies) and the tests behind them
+"""Studies of trained stacking policies (osil.stacking.reports and the held-out and relabelled data) and the tests behind them
 (osil.significance): ensembles on paired episodes, relabellings, one episode watched."""
 
 from __future__ import annotations
@@ -11,10 +11,13 @@ import pytest
 import torch
 
 from osil import significance as SG
-from osil.stacking import evaluation as EV
-from osil.stacking import studies as S
-from osil.stacking.network import StackingNetConfig
-from osil.stacking.policy import build_net, collate_demos
+from osil.stacking.data import heldout, relabelled
+from osil.stacking.learning import evaluation as EV
+from osil.stacking.learning import experiment, training
+from osil.stacking.learning.network import StackingNetConfig
+from osil.stacking.learning.policy import build_net, collate_demos
+from osil.stacking.learning.runs import Run
+from osil.stacking.reports import ensembles, relabelling, studies, watching, workload
 
 TINY = dict(D=16, heads=2, nbr_heads=2, hidden=(32, 32), action_head="discrete",
             max_frames_per_stage=3, dropout_p=0.8)
@@ -99,9 +102,9 @@ def test_homogeneity_refuses_bad_counts():
 # ------------------------------------------------------------------------------ one episode
 
 def layout_demo(layout: str, seed: int):
-    from osil.stacking.dataset import episode_to_demo
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.data.dataset import episode_to_demo
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     env = load(layout, seed=seed)
     ep = run_episode(env, ScriptedPolicy.for_env(env))
@@ -116,7 +119,7 @@ def real_demos():
 def test_embedded_frames_are_the_frames_the_network_embeds(real_demos):
     demo = real_demos["ab_c"][0]
     net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
-    frames = S.embedded_frames(net, demo, copies=3, seed=7)
+    frames = watching.embedded_frames(net, demo, copies=3, seed=7)
     d, ends = collate_demos([demo])
     sel = net.prepare_demo(d, torch.Generator().manual_seed(7), 3, ends)
     assert frames.shape == tuple(sel.mask.shape)
@@ -136,7 +139,7 @@ def test_watching_an_episode_runs_the_evaluations_episode(real_demos):
     eps = EV.make_episodes(real_demos, 3, seed=0)
     rows, _ = EV.run_episodes(spec, eps, batch_envs=1, record=True)  # environments reused
     for ep, row in zip(eps, rows):
-        w = S.watch_episode(spec, ep)
+        w = watching.watch_episode(spec, ep)
         for k in ("outcome", "success", "steps", "stages_completed", "stage_ends"):
             assert w.row[k] == row[k], k
         traj = row["trajectory"]  # the same states and actions, step by step
@@ -157,28 +160,28 @@ def test_watching_a_one_stage_episode_stops_after_its_stage(real_demos):
     spec = EV.NetSpec.from_net(net, copies=1, seed=5)
     eps = EV.stagewise_episodes(real_demos, 1, seed=0)
     rows, _ = EV.run_episodes(spec, eps, batch_envs=1)
-    w = S.watch_episode(spec, eps[0])
+    w = watching.watch_episode(spec, eps[0])
     assert (w.row["outcome"], w.row["steps"]) == (rows[0]["outcome"], rows[0]["steps"])
 
 
 @pytest.mark.slow
 def test_rendered_frames_and_key_frames_of_a_watched_episode(real_demos):
-    from osil.stacking.render import gl_available, gl_unavailable_reason
+    from osil.stacking.world.render import gl_available, gl_unavailable_reason
 
     if not gl_available():
         pytest.skip(gl_unavailable_reason())
     net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
     spec = EV.NetSpec.from_net(net, copies=1, seed=5)
     ep = EV.make_episodes(real_demos, 1, seed=0)[0]
-    w = S.watch_episode(spec, ep, render=True, height=60, width=80)
+    w = watching.watch_episode(spec, ep, render=True, height=60, width=80)
     assert len(w.frames) == w.row["steps"] + 1 and w.frames[0].shape == (60, 80, 3)
-    keys = S.key_frames(w)
+    keys = watching.key_frames(w)
     assert keys[0][0] == "start" and len(keys) == 1 + len(w.row["stage_ends"]) + (
         0 if w.row["success"] else 1)
-    plain = S.watch_episode(spec, ep, render=True, height=60, width=80, label_blocks=False)
+    plain = watching.watch_episode(spec, ep, render=True, height=60, width=80, label_blocks=False)
     assert not np.array_equal(plain.frames[0], w.frames[0])  # the letters are drawn
     with pytest.raises(ValueError, match="render=True"):
-        S.key_frames(S.watch_episode(spec, ep))
+        watching.key_frames(watching.watch_episode(spec, ep))
 
 
 # ------------------------------------------------------------------------------ with ci data
@@ -190,24 +193,24 @@ def ci_cache(tmp_path_factory):
 
 def _ci(monkeypatch, ci_cache):
     from osil.config import load_config
-    from osil.stacking import experiment as X
+
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(ci_cache))
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1)
-    data = X.load_data(cfg, progress=False)
-    net = build_net(X.net_config(cfg, "dagger"), data.train, 0, 2, 4)
+    data = experiment.load_data(cfg, progress=False)
+    net = build_net(Run.of(cfg).net_config("dagger"), data.train, 0, 2, 4)
     return cfg, data, net
 
 
 @pytest.mark.slow
 def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci_cache):
-    from osil.stacking import experiment as X
+
 
     cfg, data, net = _ci(monkeypatch, ci_cache)
-    per = S.ensemble_episodes(cfg, data, min_per_cell=3)
-    full = X.eval_episodes(cfg, data)
+    per = ensembles.ensemble_episodes(cfg, data, min_per_cell=3)
+    full = experiment.eval_episodes(cfg, data)
     assert all(per[t] <= full[t] for t in per)
-    main = X.evaluate_method(cfg, "dagger", net, data, progress=False)  # cfg.ensemble = 2
+    main = experiment.evaluate_method(cfg, "dagger", net, data, progress=False)  # cfg.ensemble = 2
     real_evaluate = EV.evaluate
 
     def no_main_size(spec, *a, **kw):
@@ -215,9 +218,9 @@ def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci
         return real_evaluate(spec, *a, **kw)
 
     monkeypatch.setattr(EV, "evaluate", no_main_size)
-    sweep = S.ensemble_sweep(cfg, data, "dagger", sizes=(1, 2), min_per_cell=3, net=net,
+    sweep = ensembles.ensemble_sweep(cfg, data, "dagger", sizes=(1, 2), min_per_cell=3, net=net,
                              progress=False)
-    key = list(S.EPISODE_KEY)
+    key = list(EV.EPISODE_KEY)
     one = sweep[sweep["copies"] == 1].set_index(key).sort_index()
     two = sweep[sweep["copies"] == 2].set_index(key).sort_index()
     assert one.index.equals(two.index) and len(one) == sum(per.values())
@@ -225,27 +228,27 @@ def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci
     ref = main.set_index(key).loc[two.index, cols]
     pd.testing.assert_frame_equal(two[cols], ref)  # the main rows, taken not rerun
     # a fresh clone with the shipped main evaluation: its rows, not a rerun
-    X.evaluation_path(cfg, "dagger", S.policy_spec(cfg, "dagger", net),
-                      X.eval_episodes(cfg, data)).unlink()
-    again = S.ensemble_sweep(cfg, data, "dagger", sizes=(1, 2), min_per_cell=3, net=net,
+    Run.of(cfg).evaluation_path("dagger", experiment.policy_spec(cfg, "dagger", net),
+                      experiment.eval_episodes(cfg, data)).unlink()
+    again = ensembles.ensemble_sweep(cfg, data, "dagger", sizes=(1, 2), min_per_cell=3, net=net,
                              progress=False, main=main)
     pd.testing.assert_frame_equal(again[cols], sweep[cols])
     with pytest.raises(ValueError, match="lacks some"):
-        S.ensemble_sweep(cfg, data, "dagger", sizes=(2,), min_per_cell=3, net=net,
+        ensembles.ensemble_sweep(cfg, data, "dagger", sizes=(2,), min_per_cell=3, net=net,
                          progress=False, main=main.iloc[:1])
-    table = S.ensemble_table(sweep)
+    table = ensembles.ensemble_table(sweep)
     assert set(table.columns.get_level_values("copies")) == {1, 2}
     from osil.config import load_config
 
     sc = load_config("stacking_studies", "ci", ensemble_sizes=(1, 2),
                      ensemble_min_episodes_per_cell=3)
-    w = S.workload(cfg, sc, data)  # counts what the sweep ran: one new size (2 is the main's)
+    w = workload.studies_workload(cfg, sc, data)  # counts what the sweep ran: one new size (2 is the main's)
     assert w.loc[("ensemble sweep", "sizes [1]", "episodes"), "count"] == len(one)
     assert w.loc[("ensemble sweep", "sizes [1]", "episodes"), "max_steps"] >= one["steps"].sum()
-    pairs = S.ensemble_pairs(sweep, reference=1)
+    pairs = ensembles.ensemble_pairs(sweep, reference=1)
     assert pairs["pairs"].sum() == len(one)
     with pytest.raises(ValueError, match="include it"):
-        S.ensemble_pairs(sweep, reference=5)
+        ensembles.ensemble_pairs(sweep, reference=5)
 
 
 def _same_demo(a, b, exact=True):
@@ -265,41 +268,41 @@ def test_the_first_heldout_slots_are_the_heldout_files_and_only_they_are_collect
     from osil.config import load_config
 
     cfg, _, _ = _ci(monkeypatch, ci_cache)  # the whole held-out file, collected
-    whole = S.load_heldout(cfg, progress=False)
-    assert not any(isinstance(d, S.HeldoutDemos) for d in whole.heldout.values())
-    lazy = S.load_heldout(cfg, progress=False, first=True)
+    whole = heldout.load_heldout(cfg, progress=False)
+    assert not any(isinstance(d, heldout.HeldoutDemos) for d in whole.heldout.values())
+    lazy = heldout.load_heldout(cfg, progress=False, first=True)
     assert sorted(lazy.heldout) == sorted(whole.heldout) and lazy.key == whole.key
     task = sorted(lazy.heldout)[-1]
     d = lazy.heldout[task]
-    assert isinstance(d, S.HeldoutDemos) and len(d) == len(whole.heldout[task]) == 2
+    assert isinstance(d, heldout.HeldoutDemos) and len(d) == len(whole.heldout[task]) == 2
     assert d.collected() == 0
-    S.prefetch_heldout(lazy, {task: 1}, progress=False)
+    heldout.prefetch_heldout(lazy, {task: 1}, progress=False)
     assert d.collected() == 1 and all(lazy.heldout[t].collected() == 0 for t in lazy.heldout
                                       if t != task)
     _same_demo(d[0], whole.heldout[task][0])
     _same_demo(d[-1], whole.heldout[task][1])  # read: collected with the slot before it
     assert d.collected() == 2
     # the watched episode: the same episode, and no other slot of its task read
-    fresh = S.load_heldout(cfg, progress=False, first=True)
-    ep, ref = S.main_episode(cfg, fresh, task, 0), S.main_episode(cfg, whole, task, 0)
+    fresh = heldout.load_heldout(cfg, progress=False, first=True)
+    ep, ref = studies.main_episode(cfg, fresh, task, 0), studies.main_episode(cfg, whole, task, 0)
     assert {k: ep[k] for k in ("seed", "demo_slot", "split")} == {
         k: ref[k] for k in ("seed", "demo_slot", "split")}
     _same_demo(ep["demo"], ref["demo"])
     assert fresh.heldout[task].collected() == ref["demo_slot"] + 1
     # what notebook 04 reads is collected by the prefetch: the sweep then collects nothing
     sc = load_config("stacking_studies", "ci", ensemble_min_episodes_per_cell=3)
-    fresh = S.load_heldout(cfg, progress=False, first=True)
-    need = S.heldout_needed(cfg, sc, fresh)
-    S.prefetch_heldout(fresh, need, progress=False)
+    fresh = heldout.load_heldout(cfg, progress=False, first=True)
+    need = studies.heldout_needed(cfg, sc, fresh)
+    heldout.prefetch_heldout(fresh, need, progress=False)
 
     def must_not_collect(*a, **kw):
         raise AssertionError("a held-out slot was collected after the prefetch")
 
-    monkeypatch.setattr(S, "collect_heldout_first", must_not_collect)
-    episodes = S.ensemble_episodes(cfg, fresh, sc.ensemble_min_episodes_per_cell)
+    monkeypatch.setattr(heldout, "collect_heldout_first", must_not_collect)
+    episodes = ensembles.ensemble_episodes(cfg, fresh, sc.ensemble_min_episodes_per_cell)
     eps = EV.make_episodes(fresh.heldout, episodes, 0, fresh.split_of)
     assert len(eps) == sum(episodes.values())
-    S.main_episode(cfg, fresh, S.watched_task(fresh, sc), sc.attention_episode)
+    studies.main_episode(cfg, fresh, studies.watched_task(fresh, sc), sc.attention_episode)
 
 
 @pytest.mark.slow
@@ -308,36 +311,36 @@ def test_first_slots_of_a_task_of_several_shards_are_its_shards_demonstrations(
     """Slots beyond the first shard: the shard of each slot is cut, not the first one
     repeated."""
     from osil.config import load_config
-    from osil.stacking.dataset import _collect_shard, _shards, task_name
+    from osil.stacking.data.dataset import collect_shard, collection_shards, task_name
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path))
     dcfg = dataclasses.replace(load_config("stacking_data", "ci"), demos_per_shard=1,
                                test_demos_per_task=3, workers=1)
-    task = task_name(_shards(dcfg, "heldout")[0]["layout"])
-    got = S.collect_heldout_first(dcfg, {task: 2}, progress=False)[task]
-    mine = [sh for sh in _shards(dcfg, "heldout") if task_name(sh["layout"]) == task][:2]
-    want = [_collect_shard(sh)[task][0] for sh in mine]
+    task = task_name(collection_shards(dcfg, "heldout")[0]["layout"])
+    got = heldout.collect_heldout_first(dcfg, {task: 2}, progress=False)[task]
+    mine = [sh for sh in collection_shards(dcfg, "heldout") if task_name(sh["layout"]) == task][:2]
+    want = [collect_shard(sh)[task][0] for sh in mine]
     assert len(got) == 2
     for a, b in zip(got, want):
         _same_demo(a, b, exact=False)
     assert not np.array_equal(got[0].actions[:5], got[1].actions[:5])  # two different shards
     with pytest.raises(ValueError, match="has not"):
-        S.collect_heldout_first(dcfg, {task: 4}, progress=False)
+        heldout.collect_heldout_first(dcfg, {task: 4}, progress=False)
 
 
 @pytest.mark.slow
 def test_relabelled_demonstrations_show_their_own_layout_and_are_evaluated(monkeypatch,
                                                                           ci_cache):
-    from osil.stacking.layouts import Layout
+    from osil.stacking.world.layouts import Layout
 
     cfg, data, net = _ci(monkeypatch, ci_cache)
-    where = S.relabelling_split(cfg, "ab c")
+    where = relabelled.relabelling_split(cfg, "ab c")
     assert len(where) == 6 and set(where.values()) <= {"train", "test", "unseen"}
     for task, split in data.split_of.items():  # every task of the data is placed
         lay = task.replace("_", " ")
         if lay in where:
             assert where[lay] == split
-    demos = S.relabelled_demos(cfg, "ab c", demos_per_task=1, progress=False)
+    demos = relabelled.relabelled_demos(cfg, "ab c", demos_per_task=1, progress=False)
     assert sorted(demos) == sorted(str(x).replace(" ", "_") for x in
                                    Layout.parse("ab c").permutations())
     assert len(demos) == 6
@@ -347,7 +350,7 @@ def test_relabelled_demonstrations_show_their_own_layout_and_are_evaluated(monke
         last = ds[0].obs["block_rel"][-1]  # (N, 3) relative to the gripper
         dz = last[src, 2] - last[dst, 2]
         assert 0.03 < dz < 0.07 and np.abs(last[src, :2] - last[dst, :2]).max() < 0.02, task
-    rows = S.evaluate_relabellings(cfg, demos, "dagger", episodes_per_task=1, net=net,
+    rows = relabelling.evaluate_relabellings(cfg, demos, "dagger", episodes_per_task=1, net=net,
                                    progress=False)
     assert sorted(rows["task"]) == sorted(demos) and len(rows) == 6
 
@@ -355,32 +358,32 @@ def test_relabelled_demonstrations_show_their_own_layout_and_are_evaluated(monke
         raise AssertionError("a cached relabelling evaluation was run again")
 
     monkeypatch.setattr(EV, "evaluate", must_not_run)
-    again = S.evaluate_relabellings(cfg, demos, "dagger", episodes_per_task=1, net=net,
+    again = relabelling.evaluate_relabellings(cfg, demos, "dagger", episodes_per_task=1, net=net,
                                     progress=False)
     pd.testing.assert_frame_equal(again, rows)
-    table = S.relabelling_table(rows)
+    table = relabelling.relabelling_table(rows)
     assert table["episodes"].sum() == 6
 
 
 @pytest.mark.slow
 def test_a_replayed_demonstration_is_the_stored_one(monkeypatch, ci_cache):
     from osil.config import load_config
-    from osil.stacking.dataset import load_dataset
-    from osil.stacking.render import gl_available
+    from osil.stacking.data.dataset import load_dataset
+    from osil.stacking.world.render import gl_available
 
     cfg, data, _ = _ci(monkeypatch, ci_cache)
     held = load_dataset(load_config("stacking_data", "ci"), "heldout", progress=False)
     task = sorted(held)[0]
     demo = held[task][1]
     render = gl_available()
-    frames = S.replay_demonstration(cfg, "heldout", task, 1, stored=demo, render=render,
+    frames = watching.replay_demonstration(cfg, "heldout", task, 1, stored=demo, render=render,
                                     height=48, width=64)
     if render:
         assert len(frames) == demo.actions.shape[0] + 1
     with pytest.raises(RuntimeError, match="differs from the stored one"):
-        S.replay_demonstration(cfg, "heldout", task, 0, stored=demo, render=False)
+        watching.replay_demonstration(cfg, "heldout", task, 0, stored=demo, render=False)
     with pytest.raises(ValueError, match="no index"):
-        S.replay_demonstration(cfg, "heldout", task, 99, render=False)
+        watching.replay_demonstration(cfg, "heldout", task, 99, render=False)
 
 
 # ------------------------------------------------------------------------------ claims
@@ -485,7 +488,7 @@ def test_the_ensemble_claim_compares_the_gains_at_few_and_many_stages():
 # ------------------------------------------------------------------------------ pictures, config
 
 def test_side_by_side_holds_the_shorter_sequence_and_refuses_unequal_heights():
-    from osil.stacking.render import side_by_side
+    from osil.stacking.world.render import side_by_side
 
     a = [np.full((10, 8, 3), i, np.uint8) for i in range(3)]
     b = [np.full((10, 6, 3), 200, np.uint8)]
@@ -537,21 +540,20 @@ def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, t
     import shutil
 
     from osil.io import CorruptFileError
-    from osil.stacking import experiment as X
-    from osil.stacking import shipped
+    from osil.stacking.learning import shipped
 
     cfg, data, _ = _ci(monkeypatch, ci_cache)
     cfg = dataclasses.replace(cfg, methods=("bc", "dagger"))
-    res = X.run(cfg, progress=False)
+    res = experiment.run(cfg, progress=False)
     monkeypatch.setattr(shipped, "shipped_dir", lambda scale: tmp_path / "shipped" / scale)
-    held = S.load_heldout(cfg, progress=False)
+    held = heldout.load_heldout(cfg, progress=False)
     from_cache = shipped.main_evaluations(cfg, held)  # nothing shipped yet: the cache's
     assert from_cache is not None and set(from_cache["method"]) == {"bc", "dagger", "demo"}
     folder = shipped.ship(cfg, res, "ci", commit="test")
     assert sorted(p.name for p in folder.iterdir()) == [
         "README.md", "bc.pt", "card.json", "dagger.pt", "evaluations.csv.gz"]
-    cached = X.load_policy(cfg, "dagger")
-    shutil.rmtree(X.run_dir(cfg))  # a fresh clone: nothing cached
+    cached = training.load_policy(cfg, "dagger")
+    shutil.rmtree(Run.of(cfg).folder())  # a fresh clone: nothing cached
     net = shipped.load_policy(cfg, "dagger")
     for k, v in cached.state_dict().items():
         torch.testing.assert_close(net.state_dict()[k], v, rtol=0, atol=0)
@@ -582,11 +584,11 @@ def test_tables_5_and_6_as_a_reader_sees_them():
              "success": bool(rng.random() < 0.5)}
             for s in (1, 2) for e in range(8) for k in (1, 10)]
     sweep = pd.DataFrame(rows)
-    t5 = S.ensemble_paper_table(S.ensemble_table(sweep))
+    t5 = ensembles.ensemble_paper_table(ensembles.ensemble_table(sweep))
     g = sweep[(sweep.stages == 2) & (sweep.copies == 10)]
     assert t5.loc[2, ("10 copies", "ours")] == rate_cell(int(g.success.sum()), len(g))
     assert t5.loc[2, ("10 copies", "paper")] == "94.6%"  # Table 5, 2 stages, 10 copies
-    pairs = S.ensemble_pairs_table(S.ensemble_pairs(sweep, reference=1))
+    pairs = ensembles.ensemble_pairs_table(ensembles.ensemble_pairs(sweep, reference=1))
     d = paired_difference(g.success.to_numpy(),
                           sweep[(sweep.stages == 2) & (sweep.copies == 1)].success.to_numpy())
     cell = pairs.loc["10 copies, 2 stages", "difference to 1 copy (points)"]
@@ -594,7 +596,7 @@ def test_tables_5_and_6_as_a_reader_sees_them():
     assert pairs.loc["10 copies, 2 stages", "paired episodes"] == 8
     rel = pd.DataFrame([{"layout": lay, "success": bool(i % 3 == 0)}
                         for lay in ("abcd", "bacd") for i in range(6)])
-    t6 = S.relabelling_paper_table(S.relabelling_table(rel))
+    t6 = relabelling.relabelling_paper_table(relabelling.relabelling_table(rel))
     assert list(t6.index) == ["abcd", "bacd"]
     assert t6.loc["abcd", "ours"] == rate_cell(2, 6) and t6.loc["bacd", "paper"] == "92.0%"
 
@@ -611,12 +613,12 @@ def test_figure_a5_redraws_from_its_saved_table(tmp_path):
     sweep = pd.DataFrame([{"task": f"t{s}", "episode": e, "start_stage": 0, "stages": s,
                            "copies": k, "success": bool(rng.random() < 0.4)}
                           for s in (1, 2, 3) for e in range(9) for k in (1, 5)])
-    table = S.ensemble_figure_table(sweep)
+    table = ensembles.ensemble_figure_table(sweep)
     table.to_csv(tmp_path / "a5.csv")
     back = pd.read_csv(tmp_path / "a5.csv", index_col=["copies", "stages"])
 
     def drawn(data):
-        ax = S.plot_ensembles(data)
+        ax = ensembles.plot_ensembles(data)
         out = [np.asarray(line.get_xydata()) for line in ax.lines]
         plt.close(ax.figure)
         return out

@@ -35,7 +35,7 @@ from typing import Any
 
 from filelock import FileLock, Timeout
 
-from osil.data.hdf5 import Demo, DemoFile, SchemaError, write_demos
+from osil.data.hdf5 import DemoFile, SchemaError, StoredDemo, write_demos
 from osil.executor import run_jobs
 
 
@@ -78,7 +78,7 @@ def _check_existing(out_path: Path, family: str, config_hash: str) -> Path:
 def collect_sharded(
     out_path: str | Path,
     shards: Sequence[Any],
-    worker: Callable[[Any], Mapping[str, list[Demo]]],
+    worker: Callable[[Any], Mapping[str, list[StoredDemo]]],
     *,
     family: str,
     env_kwargs: Mapping[str, Any],
@@ -156,7 +156,7 @@ def _collect_locked(out_path: Path, shards, worker, *, family, env_kwargs, confi
     if bar:
         bar.close()
 
-    merged: dict[str, list[Demo]] = {}
+    merged: dict[str, list[StoredDemo]] = {}
     for i in range(len(shards)):
         for task, demos in DemoFile(_shard_path(shard_dir, i), family=family).load_all().items():
             merged.setdefault(task, []).extend(demos)

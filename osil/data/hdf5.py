@@ -85,7 +85,7 @@ class _RequestError(KeyError):
 
 
 @dataclass(eq=False)  # identity comparison: arrays have no single truth value
-class Demo:
+class StoredDemo:
     """One demonstration: ``obs[key]`` is ``(T + 1, ...)``, ``actions`` is ``(T, A)``."""
 
     obs: dict[str, np.ndarray]
@@ -193,7 +193,7 @@ def _decode_attrs(items) -> dict[str, Any]:
 
 def write_demos(
     path: str | Path,
-    demos: Mapping[str, Iterable[Demo]],
+    demos: Mapping[str, Iterable[StoredDemo]],
     *,
     family: str,
     env_kwargs: Mapping[str, Any],
@@ -256,7 +256,7 @@ class DemoFile:
         if not self.path.exists():
             raise FileNotFoundError(
                 f"no demonstration file at {self.path}: collect it first (the notebooks and "
-                "osil.particle.data.get_dataset / osil.stacking.dataset create it)"
+                "osil.particle.data.get_dataset / osil.stacking.data.dataset create it)"
             )
         with self._reading():
             try:
@@ -356,7 +356,7 @@ class DemoFile:
         return sum(self._counts.values())
 
     def _load_group(self, g, obs_keys: Sequence[str] | None = None,
-                    extras: Sequence[str] | None = None) -> Demo:
+                    extras: Sequence[str] | None = None) -> StoredDemo:
         attrs, members = self._check_group(g)
         obs_group = self._child(g, "obs", "group")
         _, obs_members = self._check_group(obs_group)
@@ -374,10 +374,10 @@ class DemoFile:
         ext = {key: self._read_array(g, key, members[key])
                for key in (have_extras if extras is None else extras)}
         actions = self._read_array(g, "actions", members.get("actions"))
-        return Demo(obs=obs, actions=actions, extras=ext, attrs=attrs)
+        return StoredDemo(obs=obs, actions=actions, extras=ext, attrs=attrs)
 
     def load(self, task: str, k: int, obs_keys: Sequence[str] | None = None,
-             extras: Sequence[str] | None = None) -> Demo:
+             extras: Sequence[str] | None = None) -> StoredDemo:
         """Demonstration ``k`` of ``task``; ``obs_keys`` / ``extras``: only these (None: all)."""
         if not 0 <= k < self._counts.get(task, 0):
             raise _RequestError(f"{self.path} has no demonstration {k} of task {task!r} (it has "
@@ -386,7 +386,7 @@ class DemoFile:
             return self._load_group(f["data"][task][f"demo_{k}"], obs_keys, extras)
 
     def load_all(self, obs_keys: Sequence[str] | None = None,
-                 extras: Sequence[str] | None = None) -> dict[str, list[Demo]]:
+                 extras: Sequence[str] | None = None) -> dict[str, list[StoredDemo]]:
         """Every demonstration, in memory: ``{task: [demo_0, demo_1, ...]}``. ``obs_keys`` /
         ``extras``: keep only these observations / extras (None: all; a missing one raises
         KeyError), e.g. what a policy reads, to hold a large file in less memory."""

@@ -20,13 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from osil.data.hdf5 import Demo
+from osil.data.hdf5 import StoredDemo
 
 
 @dataclass
 class PairedBatch:
     tasks: list[str]
-    cond: list[Demo]
+    cond: list[StoredDemo]
     obs: dict[str, np.ndarray]
     actions: np.ndarray
     demo_index: np.ndarray
@@ -58,12 +58,12 @@ class PairedSampler:
 
     def __init__(
         self,
-        demos: Mapping[str, Sequence[Demo]],
+        demos: Mapping[str, Sequence[StoredDemo]],
         batch_tasks: int,
         pairs_per_demo: int,
         rng: np.random.Generator | None = None,
         step_extras: Sequence[str] = (),
-        extra: Mapping[str, Sequence[Demo]] | None = None,
+        extra: Mapping[str, Sequence[StoredDemo]] | None = None,
         pad: bool = False,
         obs_keys: Sequence[str] | None = None,
         groups: Mapping[str, Hashable] | None = None,

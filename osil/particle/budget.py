@@ -21,7 +21,7 @@ from collections.abc import Mapping
 
 import pandas as pd
 
-from osil.config import ParticleConfig
+from osil.particle.config import ParticleConfig
 from osil.stats import Rate
 
 SPLITS = ("train", "test")
@@ -29,10 +29,10 @@ SPLITS = ("train", "test")
 
 def _train_one(args) -> tuple[str, int]:
     """Process body of :func:`train_all`: one policy, trained to its checkpoint."""
-    from osil.particle import experiment as E
+    from osil.particle import experiment
 
     cfg, arch, n = args
-    E.train_policy(cfg, arch, n, progress=False)
+    experiment.train_policy(cfg, arch, n, progress=False)
     return arch, n
 
 
@@ -46,13 +46,13 @@ def train_all(cfg: ParticleConfig, workers: int = 1, progress: bool = True
     checkpoints. The datasets are collected here first, so that processes never collect the
     same file at once.
     """
-    from osil.particle import experiment as E
+    from osil.particle import experiment
 
     jobs = [(cfg, a, n) for n in sorted(cfg.landmarks, reverse=True) for a in cfg.architectures
             if not _finished(cfg, a, n)]
     if workers > 1 and len(jobs) > 1:
         for n in cfg.landmarks:
-            E.get_datasets(cfg, n)
+            experiment.get_datasets(cfg, n)
         # the executor's pool (or Ray): workers that leave interrupts to this process and do
         # not import a calling script
         from osil.executor import run_jobs
@@ -60,23 +60,23 @@ def train_all(cfg: ParticleConfig, workers: int = 1, progress: bool = True
         run_jobs(_train_one, jobs, min(workers, len(jobs)), progress=False,
                  on_done=(lambda r: print(f"trained {r[0]} N={r[1]}", flush=True))
                  if progress else None)
-    return E.run(cfg, progress=progress)
+    return experiment.run(cfg, progress=progress)
 
 
 def _finished(cfg: ParticleConfig, arch: str, n: int) -> bool:
     """Whether ``(arch, n)``'s checkpoint exists with all its iterations (loading it is cheap;
     a damaged or foreign checkpoint counts as unfinished and is handled by the trainer)."""
-    from osil.particle import experiment as E
+    from osil.particle import experiment
     from osil.train import load_checkpoint
 
-    path = E.checkpoint_path(cfg, arch, n)
+    path = experiment.checkpoint_path(cfg, arch, n)
     if not path.exists():
         return False
     try:
         payload = load_checkpoint(path)
     except Exception:  # noqa: BLE001 - the trainer reports it properly
         return False
-    return int(payload.get("iteration", 0)) >= E.iterations_for(cfg, arch)
+    return int(payload.get("iteration", 0)) >= experiment.iterations_for(cfg, arch)
 
 
 def curves(histories: Mapping[tuple[str, int], pd.DataFrame], episodes: int) -> pd.DataFrame:

@@ -25,12 +25,13 @@ import numpy as np
 import pandas as pd
 import torch
 
-from osil.config import ParticleConfig, config_dict, config_hash, seed_for
-from osil.data.hdf5 import Demo, DemoFile, write_demos
+from osil.config import config_dict, config_hash, seed_for
+from osil.data.hdf5 import DemoFile, StoredDemo, write_demos
 from osil.data.sampler import PairedSampler
 from osil.io import cache_dir
 from osil.nn import set_torch_threads
-from osil.particle import models as M
+from osil.particle import models
+from osil.particle.config import ParticleConfig
 from osil.particle.demonstrator import demonstrator_actions
 from osil.particle.env import BatchedParticleReaching, check_num_landmarks
 from osil.provenance import code_version
@@ -59,13 +60,13 @@ def _data_key(cfg: ParticleConfig) -> dict:
 def collect(
     num_landmarks: int, demos_per_task: int, episode_steps: int, noise_std: float,
     rng: np.random.Generator,
-) -> dict[str, list[Demo]]:
+) -> dict[str, list[StoredDemo]]:
     """Noisy scripted demonstrations, ``demos_per_task`` successful ones for each target.
 
     All episodes run at once in the batched environment; failures (rare) are redrawn.
     """
     n = check_num_landmarks(num_landmarks)
-    out: dict[str, list[Demo]] = {task_name(t): [] for t in range(n)}
+    out: dict[str, list[StoredDemo]] = {task_name(t): [] for t in range(n)}
     need = {t: demos_per_task for t in range(n)}
     while any(need.values()):
         targets = np.concatenate([np.full(k, t) for t, k in need.items() if k])
@@ -87,7 +88,7 @@ def collect(
             if need[t] == 0:
                 continue
             out[task_name(t)].append(
-                Demo(
+                StoredDemo(
                     obs={k: v[e] for k, v in stacked.items()},
                     actions=actions[e],
                     attrs={"target": t, "success": True},
@@ -121,21 +122,23 @@ def get_datasets(cfg: ParticleConfig, num_landmarks: int) -> dict[str, Path]:
     return paths
 
 
-def load_datasets(cfg: ParticleConfig, num_landmarks: int) -> dict[str, dict[str, list[Demo]]]:
+def load_datasets(cfg: ParticleConfig, num_landmarks: int
+                  ) -> dict[str, dict[str, list[StoredDemo]]]:
     return {s: DemoFile(p, family=FAMILY).load_all()
             for s, p in get_datasets(cfg, num_landmarks).items()}
 
 
 # ------------------------------------------------------------------------------- training
 
-def make_batch_fn(model: M.ParticlePolicy, demos: dict[str, list[Demo]], cfg: ParticleConfig):
+def make_batch_fn(model: models.ParticlePolicy, demos: dict[str, list[StoredDemo]],
+                  cfg: ParticleConfig):
     """``batch_fn(rng)`` for the trainer: paired sampling, as tensors for ``model``."""
 
     def batch_fn(rng):
         b = PairedSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo, rng).sample()
         return (
-            M.demo_tensors(b.cond, model.reads),
-            M.obs_tensors(b.obs),
+            models.demo_tensors(b.cond, model.reads),
+            models.obs_tensors(b.obs),
             torch.as_tensor(b.demo_index),
             torch.as_tensor(b.actions),
         )
@@ -165,7 +168,7 @@ def checkpoint_path(cfg: ParticleConfig, architecture: str, num_landmarks: int) 
     return cache_dir() / FAMILY / "checkpoints" / key / f"{architecture}_n{num_landmarks:02d}.pt"
 
 
-def model_meta(architecture: str, model: M.ParticlePolicy) -> dict:
+def model_meta(architecture: str, model: models.ParticlePolicy) -> dict:
     return {"family": FAMILY, "architecture": architecture, "model_config": model.config()}
 
 
@@ -194,17 +197,17 @@ def train_policy(
     callbacks: Sequence[Callback] = (),
     progress: bool = True,
     datasets: dict | None = None,
-) -> tuple[M.ParticlePolicy, pd.DataFrame]:
+) -> tuple[models.ParticlePolicy, pd.DataFrame]:
     """Train (or resume, or load if finished) one policy; returns it and its per-epoch history.
 
     The history has ``loss``, ``train_success``/``test_success`` at curve points, and
     ``train_seconds`` (wall time spent in optimisation steps, not evaluation).
     """
-    M.check_architecture(architecture)
+    models.check_architecture(architecture)
     set_torch_threads(cfg.threads)
     datasets = datasets or load_datasets(cfg, num_landmarks)
     torch.manual_seed(seed_for(cfg.seed, "init", architecture, num_landmarks))
-    model = M.build(architecture, num_landmarks, cfg)
+    model = models.build(architecture, num_landmarks, cfg)
     curve = SuccessCurve(cfg, num_landmarks, datasets, cfg.eval_every_epochs,
                          cfg.curve_episodes, architecture)
     trainer = Trainer(
@@ -227,7 +230,7 @@ def train_policy(
 
 def load_policy(path: str | Path, architecture: str, num_landmarks: int, cfg=None):
     """Rebuild a trained policy from its checkpoint; refuses one of another architecture."""
-    model = M.build(architecture, num_landmarks, cfg)
+    model = models.build(architecture, num_landmarks, cfg)
     payload = load_checkpoint(path, model_meta(architecture, model))
     model.load_state_dict(payload["model"])
     return model.eval()
@@ -237,8 +240,8 @@ def load_policy(path: str | Path, architecture: str, num_landmarks: int, cfg=Non
 
 @torch.no_grad()
 def evaluate(
-    model: M.ParticlePolicy,
-    datasets: dict[str, dict[str, list[Demo]]],
+    model: models.ParticlePolicy,
+    datasets: dict[str, dict[str, list[StoredDemo]]],
     num_landmarks: int,
     split: str,
     episodes: int,
@@ -268,10 +271,10 @@ def evaluate(
         obs = env.reset(targets, position, landmarks)
     else:
         obs = env.reset(targets)
-    emb = model.encode(M.demo_tensors(cond, model.reads))
+    emb = model.encode(models.demo_tensors(cond, model.reads))
     done = False
     while not done:
-        action = model.act(emb, M.obs_tensors(obs)).numpy()
+        action = model.act(emb, models.obs_tensors(obs)).numpy()
         obs, _, done = env.step(action)
     model.train(was_training)
     ok = env.success()
@@ -341,7 +344,7 @@ def demonstrator_success(
     return Rate(int(env.success().sum()), episodes)
 
 
-def dataset_statistics(demos: dict[str, list[Demo]]) -> dict[str, float]:
+def dataset_statistics(demos: dict[str, list[StoredDemo]]) -> dict[str, float]:
     """Counts and trajectory statistics of one demonstration set."""
     from osil.particle.env import SUCCESS_RADIUS
 

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from osil.data.hdf5 import Demo
+from osil.data.hdf5 import StoredDemo
 from osil.nn.attention import SoftAttention
 
 ARCHITECTURES = ("plain_lstm", "lstm_attention", "final_state_attention")
@@ -60,7 +60,7 @@ def demo_frames(num_frames: int, stride: int) -> np.ndarray:
     return idx
 
 
-def demo_tensors(demos: list[Demo], frames: str | int = 1) -> dict[str, torch.Tensor]:
+def demo_tensors(demos: list[StoredDemo], frames: str | int = 1) -> dict[str, torch.Tensor]:
     """Stack demonstrations into a batch: ``frames`` is a stride, or ``"final"`` (last frame)."""
     T = demos[0].obs["position"].shape[0]
     idx = np.array([T - 1]) if frames == "final" else demo_frames(T, int(frames))

@@ -1,16 +1,21 @@
 """Block stacking with a Fetch arm (paper section 3.2) as a dm_control composer task.
 
-Public API (re-exported lazily, so ``import osil.stacking.layouts`` stays light):
+The package's wings, lowest first (each imports only those below it; docs/architecture.md):
+``world`` (the environment, the scripted demonstrator, rendering), ``config`` and ``methods``,
+``data``, ``learning``, ``reports``.
+
+The world's public API (re-exported lazily, so ``import osil.stacking.world.layouts`` stays
+light):
 
 * ``load(layout, *, seed, start_stage=0, **options) -> StackingEnvironment`` (a
   ``composer.Environment`` / ``dm_env.Environment``), ``StackingTask``,
-  ``STEPS_PER_STAGE``, ``MAX_DELTA`` (``osil.stacking.task``);
+  ``STEPS_PER_STAGE``, ``MAX_DELTA`` (``osil.stacking.world.task``);
 * ``ScriptedPolicy``, ``DemoParams``, ``DEFAULT_NOISE_STD``, ``run_episode``
-  (``osil.stacking.demonstrator``);
-* ``discretise``, ``undiscretise``, ``bin_centres`` (``osil.stacking.actions``);
-* ``frame``, ``video`` (``osil.stacking.render``);
-* ``Layout``, ``LayoutError``, ``MAX_BLOCKS`` (``osil.stacking.layouts``), ``Outcome``,
-  ``Geometry`` (``osil.stacking.outcomes``).
+  (``osil.stacking.world.demonstrator``);
+* ``discretise``, ``undiscretise``, ``bin_centres`` (``osil.stacking.world.actions``);
+* ``frame``, ``video`` (``osil.stacking.world.render``);
+* ``Layout``, ``LayoutError``, ``MAX_BLOCKS`` (``osil.stacking.world.layouts``), ``Outcome``,
+  ``Geometry`` (``osil.stacking.world.outcomes``).
 """
 
 import importlib as _importlib
@@ -48,7 +53,7 @@ def __getattr__(name):
     module = _EXPORTS.get(name)
     if module is None:
         raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(_importlib.import_module(f"{__name__}.{module}"), name)
+    value = getattr(_importlib.import_module(f"{__name__}.world.{module}"), name)
     globals()[name] = value
     return value
 

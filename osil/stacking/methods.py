@@ -1,8 +1,11 @@
 """The block stacking methods (paper section 5) by name: what each one conditions on, whether it
 runs DAgger rounds, a head it pins, and the names the tables and figures print.
 
-Kept apart from :mod:`osil.stacking.experiment` (which imports torch) so that
-:class:`osil.config.StackingConfig` can check its ``methods`` without that import.
+Kept apart from :mod:`osil.stacking.learning` (which imports torch) so that
+:class:`osil.stacking.config.StackingConfig` can check its ``methods`` without that import.
+``"demo"``, in :data:`PRETTY` and in result rows only, is the scripted demonstrator evaluated as
+a policy (the paper's Demo column; :func:`osil.stacking.learning.experiment.evaluate_scripted`),
+not a learned method.
 """
 
 METHODS = {

@@ -12,7 +12,8 @@ Layout (``policies/stacking/<scale>/``, committed):
   version), the commit, and per method its iterations, training time and evaluation summary.
 
 A shipped policy is used only for the run it came from: :func:`load_policy` takes the cache's
-checkpoint first, then the shipped one if the shipped run key equals ``run_key(cfg)`` (the
+checkpoint first, then the shipped one if the shipped run key equals the run's key
+(:attr:`.runs.Run.key`: the
 training fields, the data's key and the learning code's version), and otherwise says what
 differs and returns None, so the caller trains. Writing them is :func:`ship`'s job, after a
 run of notebook 03.
@@ -28,7 +29,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from osil.config import StackingConfig, config_dict
+from osil.config import config_dict
 from osil.io import (
     atomic_write_bytes,
     atomic_write_checked,
@@ -36,8 +37,11 @@ from osil.io import (
     read_checked,
     repo_root,
 )
-from osil.stacking import experiment as X
-from osil.stacking.network import StackingPolicyNet
+from osil.stacking.config import StackingConfig
+from osil.stacking.data import splits
+from osil.stacking.learning import experiment, training
+from osil.stacking.learning.network import StackingPolicyNet
+from osil.stacking.learning.runs import Run
 from osil.train import load_checkpoint
 
 # Evaluation columns kept in the shipped file (everything a table or figure reads, and the time
@@ -68,13 +72,15 @@ def card(scale: str) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def why_not_shipped(cfg: StackingConfig, scale: str) -> str | None:
+def why_not_shipped(cfg: StackingConfig | Run, scale: str) -> str | None:
     """None if the policies shipped for ``scale`` were trained by exactly ``cfg``'s run (same
     run key), else why not."""
+    run = Run.of(cfg)
+    cfg = run.cfg
     c = card(scale)
     if c is None:
         return f"no policies are shipped for {scale!r} ({shipped_dir(scale)})"
-    want = json.loads(json.dumps(X.run_key(cfg)))
+    want = json.loads(json.dumps(run.key))
     diff = _differences(c["run_key"], want)
     if diff:
         return (f"the policies shipped for {scale!r} were trained by another run: it differs "
@@ -83,16 +89,18 @@ def why_not_shipped(cfg: StackingConfig, scale: str) -> str | None:
     return None
 
 
-def load_policy(cfg: StackingConfig, method: str, scale: str | None = None,
+def load_policy(cfg: StackingConfig | Run, method: str, scale: str | None = None,
                 verbose: bool = True) -> StackingPolicyNet | None:
     """``method``'s final policy for ``cfg``: the cache's checkpoint if it is complete, else
     the shipped one for ``scale`` (default ``cfg.data_scale``) if it was trained by ``cfg``'s
     run; None (and, with ``verbose``, why) when neither exists, so the caller trains."""
-    r = X.rounds_of(cfg, method)
-    if X._checkpoint_complete(cfg, method, r):
-        return X.load_policy(cfg, method)
+    run = Run.of(cfg)
+    cfg = run.cfg
+    r = run.rounds_of(method)
+    if training.checkpoint_complete(run, method, r):
+        return training.load_policy(run, method)
     scale = scale or cfg.data_scale
-    why = why_not_shipped(cfg, scale)
+    why = why_not_shipped(run, scale)
     path = shipped_dir(scale) / f"{method}.pt"
     if why is None and not path.exists():
         why = f"no shipped policy for {method!r} in {shipped_dir(scale)}"
@@ -101,76 +109,82 @@ def load_policy(cfg: StackingConfig, method: str, scale: str | None = None,
             print(f"{method}: not in the cache, and {why}")
         return None
     payload = torch.load(io.BytesIO(read_checked(path)), map_location="cpu", weights_only=False)
-    meta = X.model_meta(cfg, method, r)
+    meta = run.model_meta(method, r)
     if payload.get("meta") != meta:
         raise ValueError(f"{path} holds a policy for {payload.get('meta')}, not {meta}: the "
                          "shipped files are inconsistent; ship them again")
-    if payload.get("run_key") != json.loads(json.dumps(X.run_key(cfg))):
+    if payload.get("run_key") != json.loads(json.dumps(run.key)):
         raise ValueError(f"{path} was trained by another run than its card says: ship again")
-    net = StackingPolicyNet(X.net_config(cfg, method))
+    net = StackingPolicyNet(run.net_config(method))
     net.load_state_dict(payload["state"])
     return net.eval()
 
 
-def load_evaluations(cfg: StackingConfig, scale: str | None = None) -> pd.DataFrame | None:
+def load_evaluations(cfg: StackingConfig | Run, scale: str | None = None) -> pd.DataFrame | None:
     """The shipped main evaluation of ``cfg``'s run (one row per method and episode), or None
     if none was shipped for that run."""
-    scale = scale or cfg.data_scale
-    if why_not_shipped(cfg, scale) is not None:
+    run = Run.of(cfg)
+    scale = scale or run.cfg.data_scale
+    if why_not_shipped(run, scale) is not None:
         return None
     path = shipped_dir(scale) / "evaluations.csv.gz"
     return pd.read_csv(path) if path.exists() else None
 
 
-def main_evaluations(cfg: StackingConfig, data: X.StackingData,
+def main_evaluations(cfg: StackingConfig | Run, data: splits.StackingData,
                      methods: Sequence[str] | None = None, scale: str | None = None
                      ) -> pd.DataFrame | None:
     """The main evaluation of ``cfg``'s run (``methods``, default ``cfg.methods``, and the Demo
     policy): from the cache where every one is cached, else the shipped file of that run, else
     None (run notebook 03)."""
+    run = Run.of(cfg)
+    cfg = run.cfg
     from osil.io import load_pickle
-    from osil.stacking import evaluation as EV
-    from osil.stacking.studies import policy_spec
+    from osil.stacking.learning import evaluation
+    from osil.stacking.learning.experiment import policy_spec
 
     methods = list(methods or cfg.methods)
-    episodes = X.eval_episodes(cfg, data)
+    episodes = experiment.eval_episodes(run, data)
     parts = []
     for m in methods:
-        net = load_policy(cfg, m, scale, verbose=False)
-        path = None if net is None else X.evaluation_path(cfg, m, policy_spec(cfg, m, net),
+        net = load_policy(run, m, scale, verbose=False)
+        path = None if net is None else run.evaluation_path(m, policy_spec(run, m, net),
                                                            episodes)
         if path is None or not path.exists():
             parts = None
             break
         parts.append(load_pickle(path))
-    demo = X.evaluation_path(cfg, "demo", EV.ScriptedSpec(data.data_config.noise_std), episodes)
+    demo = run.evaluation_path("demo", evaluation.ScriptedSpec(data.data_config.noise_std),
+                               episodes)
     if parts is not None and demo.exists():
         ev = pd.concat([*parts, load_pickle(demo)], ignore_index=True)
         return ev[[c for c in EVAL_COLUMNS if c in ev.columns]]
-    shipped = load_evaluations(cfg, scale)
+    shipped = load_evaluations(run, scale)
     if shipped is None:
         return None
     keep = shipped["method"].isin([*methods, "demo"])
     return shipped[keep].reset_index(drop=True)
 
 
-def ship(cfg: StackingConfig, results: X.Results, scale: str, commit: str,
+def ship(cfg: StackingConfig | Run, results: experiment.Results, scale: str, commit: str,
          methods: Sequence[str] | None = None) -> Path:
     """Write the final policies of ``results`` (a cached run of ``cfg``) and its evaluation
     into :func:`shipped_dir` ``(scale)``, with their card; returns the folder."""
+    run = Run.of(cfg)
+    cfg = run.cfg
     out = shipped_dir(scale)
     out.mkdir(parents=True, exist_ok=True)
-    key = json.loads(json.dumps(X.run_key(cfg)))
+    key = json.loads(json.dumps(run.key))
     methods = list(methods or results.trained)
     ev = results.evaluations
     summary = {}
     for m in methods:
-        r = X.rounds_of(cfg, m)
-        payload = load_checkpoint(X.checkpoint_path(cfg, m, r), X.model_meta(cfg, m, r))
+        r = run.rounds_of(m)
+        payload = load_checkpoint(run.checkpoint_path(m, r), run.model_meta(m, r))
         state = payload.get("ema") if cfg.ema_decay and payload.get("ema") is not None \
             else payload["model"]
         buf = io.BytesIO()
-        torch.save({"meta": X.model_meta(cfg, m, r), "run_key": key,
+        torch.save({"meta": run.model_meta(m, r), "run_key": key,
                     "state": {k: v.detach().cpu().clone() for k, v in state.items()},
                     "iteration": int(payload.get("iteration", 0))}, buf)
         atomic_write_checked(out / f"{m}.pt", buf.getbuffer())
@@ -194,11 +208,11 @@ def ship(cfg: StackingConfig, results: X.Results, scale: str, commit: str,
 
 
 def _card_markdown(info: dict, ev: pd.DataFrame) -> str:
-    from osil.stacking.evaluation import success_table
+    from osil.stacking.learning.evaluation import success_table
 
     lines = [f"# Shipped block-stacking policies, `{info['scale']}`", "",
              f"Trained by notebook 03 at commit `{info['commit']}`; loaded by "
-             "`osil.stacking.shipped.load_policy` only for a run with the same key "
+             "`osil.stacking.learning.shipped.load_policy` only for a run with the same key "
              "(`card.json`: config, data key, learning-code version).", "",
              "| method | round | iterations | training (min) | episodes | success |",
              "|---|---|---|---|---|---|"]

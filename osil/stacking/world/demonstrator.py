@@ -43,9 +43,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from osil.stacking import outcomes
-from osil.stacking.layouts import Layout
-from osil.stacking.task import MAX_DELTA, grasped_block
+from osil.stacking.world import outcomes
+from osil.stacking.world.layouts import Layout
+from osil.stacking.world.task import MAX_DELTA, grasped_block
 
 # Collection noise (section 3.3): std of Gaussian noise on the actions in [-1, 1] (0.1 is
 # 3 mm of mocap motion per step).  Measured (benchmarks/stacking_env.py --success 25):
@@ -97,7 +97,7 @@ class DemoParams:
     contact_noise_scale: float = 0.3  # collection noise factor in CONTACT_PHASES
 
 
-# The DAgger labeller (osil.stacking.evaluation, record=True): the demonstrator with labels that
+# The DAgger labeller (learning.evaluation, record=True): the demonstrator with labels that
 # are continuous where a policy of about 1 cm precision lives. The collection demonstrator's
 # thresholds are far tighter than the physics needs (measured, 8 seeds each: grasps succeed with
 # the aim 2 cm off in x and 1.5 cm in y; "resting on" allows half an edge, 2.5 cm), and its

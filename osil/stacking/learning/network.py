@@ -1,9 +1,14 @@
 """Block-stacking policy network of One-Shot Imitation Learning (Duan et al. 2017, section 4 and
 Appendix B.1, Modules 1-3): demonstration network -> context network -> manipulation network.
 
+The three modules and the frame selection in front of them stay in one module (~900 lines,
+most of it the shape contracts and the paper's choices written beside the code): they share
+the padded batch types and their masks, and the architecture reads in one place against
+Appendix B.1.
+
 Interface
 ---------
-Demonstration (:class:`Demo`), ``B`` demonstrations padded to ``T`` steps and ``N`` blocks:
+Demonstration (:class:`DemoBatch`), ``B`` demonstrations padded to ``T`` steps and ``N`` blocks:
 
     blocks      (B, T, N, 3) float  each block's (x, y, z) relative to the gripper, in label
                                     order (block slot i = label i)
@@ -163,7 +168,7 @@ class StackingNetConfig:
 
 
 @dataclass
-class Demo:
+class DemoBatch:
     """A padded batch of demonstrations (see module docstring); masks default to all real."""
 
     blocks: Tensor  # (B, T, N, 3)
@@ -179,9 +184,9 @@ class Demo:
         if self.block_mask is None:
             self.block_mask = torch.ones(B, N, dtype=torch.bool, device=dev)  # (B, N)
 
-    def repeat(self, copies: int) -> Demo:
+    def repeat(self, copies: int) -> DemoBatch:
         """``copies`` stacked copies, copy-major: row ``k*B + b`` is demonstration b."""
-        return Demo(
+        return DemoBatch(
             self.blocks.repeat(copies, 1, 1, 1),
             self.robot.repeat(copies, 1, 1),
             self.mask.repeat(copies, 1),
@@ -224,7 +229,7 @@ class DemoEmbedding:
 # frame selection: temporal dropout, final state, snapshot
 
 
-def select_frames(demo: Demo, frames: Tensor, frame_mask: Tensor | None = None) -> Demo:
+def select_frames(demo: DemoBatch, frames: Tensor, frame_mask: Tensor | None = None) -> DemoBatch:
     """Demo made of the given frames, in the given order.
 
     Args:
@@ -241,7 +246,7 @@ def select_frames(demo: Demo, frames: Tensor, frame_mask: Tensor | None = None) 
     S = idx.shape[1]
     blocks = demo.blocks.gather(1, idx[:, :, None, None].expand(B, S, N, C))  # (B, S, N, 3)
     robot = demo.robot.gather(1, idx[:, :, None].expand(B, S, demo.robot.shape[-1]))  # (B, S, 2)
-    return Demo(blocks, robot, frame_mask.clone(), demo.block_mask.clone())
+    return DemoBatch(blocks, robot, frame_mask.clone(), demo.block_mask.clone())
 
 
 def temporal_dropout_frames(
@@ -329,9 +334,9 @@ def stage_dropout_frames(
 
 
 def downsample(
-    demo: Demo, p: float, generator: torch.Generator | None = None, copies: int = 1,
+    demo: DemoBatch, p: float, generator: torch.Generator | None = None, copies: int = 1,
     stage_ends: Tensor | None = None, max_per_stage: int = 0,
-) -> Demo:
+) -> DemoBatch:
     """Temporal dropout (section 4.1): ``copies`` independently downsampled copies of ``demo``
     (copy-major rows ``k*B + b``), each keeping ``ceil(L(1-p))`` steps in order; with
     ``max_per_stage > 0``, at most that many per stage (:func:`stage_dropout_frames`)."""
@@ -345,7 +350,7 @@ def downsample(
     return select_frames(demo.repeat(copies), frames, frame_mask)
 
 
-def final_state(demo: Demo) -> Demo:
+def final_state(demo: DemoBatch) -> DemoBatch:
     """The last real frame of each demonstration (the "final state" conditioning)."""
     T = demo.mask.shape[1]
     pos = torch.arange(T, device=demo.mask.device)  # (T,)
@@ -374,7 +379,7 @@ def stage_end_frames(
     return frames, frame_mask
 
 
-def snapshot(demo: Demo, stage_ends: Sequence[Sequence[int]] | Tensor) -> Demo:
+def snapshot(demo: DemoBatch, stage_ends: Sequence[Sequence[int]] | Tensor) -> DemoBatch:
     """The "snapshot" conditioning: the given stage-end frames (last frame of each stage)."""
     frames, frame_mask = stage_end_frames(stage_ends, demo.mask.device)
     return select_frames(demo, frames, frame_mask)
@@ -508,7 +513,7 @@ class DemonstrationNetwork(nn.Module):
             for a in cfg.dilations
         )
 
-    def forward(self, demo: Demo) -> tuple[Tensor, list[Tensor]]:
+    def forward(self, demo: DemoBatch) -> tuple[Tensor, list[Tensor]]:
         """-> embedding (B, T, N, D), neighbourhood weights per block [(B, T, N, H, N)]."""
         xyz = demo.blocks  # (B, T, N, 3)
         B, T, N, _ = xyz.shape
@@ -682,26 +687,26 @@ class StackingPolicyNet(nn.Module):
 
     # -- input preprocessing -------------------------------------------------------------------
 
-    def _scaled(self, x: Demo | Observation) -> Demo | Observation:
+    def _scaled(self, x: DemoBatch | Observation) -> DemoBatch | Observation:
         """Inputs in network units: positions x ``pos_scale``, gripper state x ``robot_scale``
         (identity, same object, at the defaults)."""
         cfg = self.config
         if cfg.pos_scale == 1.0 and all(r == 1.0 for r in cfg.robot_scale):
             return x
         rs = x.robot.new_tensor(cfg.robot_scale)  # (robot_dim,)
-        if isinstance(x, Demo):
-            return Demo(x.blocks * cfg.pos_scale, x.robot * rs, x.mask, x.block_mask)
+        if isinstance(x, DemoBatch):
+            return DemoBatch(x.blocks * cfg.pos_scale, x.robot * rs, x.mask, x.block_mask)
         return Observation(x.blocks * cfg.pos_scale, x.robot * rs)
 
     # -- demonstration side ------------------------------------------------------------------
 
     def prepare_demo(
         self,
-        demo: Demo,
+        demo: DemoBatch,
         generator: torch.Generator | None = None,
         copies: int = 1,
         stage_ends: Sequence[Sequence[int]] | Tensor | None = None,
-    ) -> Demo:
+    ) -> DemoBatch:
         """Frames the configured conditioning shows the network (``copies`` only for "full")."""
         cond = self.config.conditioning
         if cond == "full":
@@ -718,7 +723,7 @@ class StackingPolicyNet(nn.Module):
 
     def embed_demo(
         self,
-        demo: Demo,
+        demo: DemoBatch,
         *,
         generator: torch.Generator | None = None,
         copies: int = 1,
@@ -743,7 +748,7 @@ class StackingPolicyNet(nn.Module):
 
     def forward(
         self,
-        demo: Demo | DemoEmbedding,
+        demo: DemoBatch | DemoEmbedding,
         obs: Observation,
         demo_index: Tensor | None = None,
         *,
@@ -752,7 +757,8 @@ class StackingPolicyNet(nn.Module):
     ) -> Tensor:
         """Action output for each observation: logits (B_obs, A, max_bins) or mean (B_obs, A).
 
-        ``demo``: a raw :class:`Demo` (frames selected per ``config.conditioning``, one copy) or
+        ``demo``: a raw :class:`DemoBatch` (frames selected per ``config.conditioning``, one
+        copy) or
         a :class:`DemoEmbedding`, whose rows ``demo_index`` indexes directly.
         """
         emb = (
@@ -821,7 +827,7 @@ class StackingPolicyNet(nn.Module):
 
     def predict(
         self,
-        demo: Demo | DemoEmbedding,
+        demo: DemoBatch | DemoEmbedding,
         obs: Observation,
         demo_index: Tensor | None = None,
         *,
@@ -853,7 +859,7 @@ class StackingPolicyNet(nn.Module):
     @torch.no_grad()
     def act(
         self,
-        demo: Demo | DemoEmbedding,
+        demo: DemoBatch | DemoEmbedding,
         obs: Observation,
         demo_index: Tensor | None = None,
         **kwargs,
@@ -881,7 +887,7 @@ class StackingPolicyNet(nn.Module):
 
 __all__ = [
     "ContextNetwork",
-    "Demo",
+    "DemoBatch",
     "DemoEmbedding",
     "DemonstrationNetwork",
     "ManipulationNetwork",

@@ -9,15 +9,12 @@
   episodes (tested for both heads; a batched forward rounds differently with the batch around
   a row, so the l2 head acts in float64, ``policy.ACT_DTYPE``, and the discrete head's greedy
   bin absorbs float32 rounding).
-* Lockstep: a worker keeps up to ``batch_envs`` environments running at once and asks its policy
-  for the actions of all of them in ONE call (for a learned policy one network forward); a
-  finished environment is refilled with the next episode. Environments are reused per layout
-  (reseeded, so an episode is the same as in a fresh environment).
+* Lockstep: the episodes run in :func:`.lockstep.run_lockstep`, the one episode loop.
 * Workers: the episode list is dealt round-robin into one chunk per worker, run by the
   executor (:func:`osil.executor.run_jobs`: a local spawn pool, or Ray); policies travel as
   picklable specs (:class:`NetSpec`, :class:`ScriptedSpec`, :class:`ZeroSpec`), once per call
   (Ray's object store) beside the chunks.
-* Every episode's outcome class is kept (``osil.stacking.outcomes.Outcome`` values: success,
+* Every episode's outcome class is kept (``osil.stacking.world.outcomes.Outcome`` values: success,
   recoverable failure (timed out), manipulation failure, wrong move); :func:`success_table`
   groups by split and number of stages with episode counts and 95% Wilson intervals.
 * Stage-wise evaluation (appendix B.5, Figure 7): :func:`evaluate_stagewise` resets to the start
@@ -25,17 +22,12 @@
   stage (``steps_per_stage`` steps); success = stage ``k+1`` completed. :class:`StagewiseCallback`
   runs it during training for the learning curves.
 * Time limit: an episode spec carries ``steps_per_stage`` (:func:`make_episodes`; default the
-  environment's ``STEPS_PER_STAGE``): a full episode from stage ``k`` of an ``S``-stage task
-  runs at most ``steps_per_stage * (S - k)`` control steps, a one-stage episode
-  ``steps_per_stage``. The runner sets it on the environment before each reset, so a pooled
-  environment never keeps another episode's limit and the environment's own termination agrees
-  with the runner's (``StackingConfig.eval_steps_per_stage``; docs/methods.md).
+  environment's ``STEPS_PER_STAGE``; ``StackingConfig.eval_steps_per_stage``; docs/methods.md).
 """
 
 from __future__ import annotations
 
 import time
-from collections import Counter
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -45,16 +37,18 @@ import numpy as np
 import pandas as pd
 import torch
 
-from osil.data.hdf5 import Demo as StoredDemo
+from osil.data.hdf5 import StoredDemo
 from osil.executor import run_jobs
 from osil.nn import set_torch_threads
-from osil.stacking.dataset import layout_of, seed_for
-from osil.stacking.layouts import Layout
-from osil.stacking.outcomes import Outcome
+from osil.stacking.data.dataset import layout_of, seed_for
+from osil.stacking.learning import lockstep
+from osil.stacking.world.outcomes import Outcome
 from osil.stats import Rate
 from osil.train import Callback
 
 SUCCESS = Outcome.SUCCESS.value
+# What identifies one episode across evaluations of the same episode list.
+EPISODE_KEY = ("task", "episode", "start_stage")
 
 
 # ------------------------------------------------------------------------------ policy specs
@@ -75,13 +69,13 @@ class NetSpec:
         return cls(net.config, state, copies, seed, device)
 
     def build(self):
-        from osil.stacking.network import StackingPolicyNet
+        from osil.stacking.learning.network import StackingPolicyNet
 
         net = StackingPolicyNet(self.config)
         net.load_state_dict(self.state)
         return net.to(self.device).eval()
 
-    def actor(self, episodes: list[dict]) -> _Actor:
+    def actor(self, episodes: list[dict]) -> lockstep.Actor:
         return _NetActor(self, episodes)
 
 
@@ -91,7 +85,7 @@ class ScriptedSpec:
 
     noise_std: float = 0.0
 
-    def actor(self, episodes: list[dict]) -> _Actor:
+    def actor(self, episodes: list[dict]) -> lockstep.Actor:
         return _ScriptedActor(self.noise_std)
 
 
@@ -99,23 +93,16 @@ class ScriptedSpec:
 class ZeroSpec:
     """A do-nothing policy (zero motion, gripper open): times out, a recoverable failure."""
 
-    def actor(self, episodes: list[dict]) -> _Actor:
-        return _Actor()
+    def actor(self, episodes: list[dict]) -> lockstep.Actor:
+        return lockstep.Actor()
 
 
-class _Actor:
-    """Acts for environment slots; ``begin`` is called when a slot starts episode ``e``."""
+class _NetActor(lockstep.Actor):
+    """The learned policy of a :class:`NetSpec` (``policy``: its
+    :class:`~.policy.LearnedPolicy`, one demonstration slot per episode)."""
 
-    def begin(self, slot: int, e: int, env, episode: dict) -> None:
-        pass
-
-    def act(self, slots: list[int], episodes: list[int], observations: list[dict]) -> np.ndarray:
-        return np.zeros((len(slots), 4), np.float32)
-
-
-class _NetActor(_Actor):
     def __init__(self, spec: NetSpec, episodes: list[dict]):
-        from osil.stacking.policy import LearnedPolicy
+        from osil.stacking.learning.policy import LearnedPolicy
 
         # each episode's downsamplings from (spec seed, episode seed) alone: the same whatever
         # chunk, worker or lockstep batch the episode lands in
@@ -128,13 +115,13 @@ class _NetActor(_Actor):
         return self.policy.act(observations, episodes)
 
 
-class _ScriptedActor(_Actor):
+class _ScriptedActor(lockstep.Actor):
     def __init__(self, noise_std: float):
         self.noise_std = noise_std
         self.policies: dict[int, Any] = {}
 
     def begin(self, slot, e, env, episode):
-        from osil.stacking.demonstrator import ScriptedPolicy
+        from osil.stacking.world.demonstrator import ScriptedPolicy
 
         rng = np.random.default_rng(seed_for(episode["seed"], "noise"))
         self.policies[slot] = ScriptedPolicy.for_env(env, noise_std=self.noise_std, rng=rng)
@@ -143,180 +130,13 @@ class _ScriptedActor(_Actor):
         return np.stack([self.policies[s](o) for s, o in zip(slots, observations)])
 
 
-# ------------------------------------------------------------------------------ lockstep runner
-
-# Second seed word of an episode's expert-mixing generator (DAgger's mixture policy): a stream of
-# its own, independent of the environment's placements drawn from the same episode seed.
-_MIX_STREAM = 7
-
-
-def _new_env(layout: str, seed: int, start_stage: int):
-    from osil.stacking.task import load
-
-    return load(layout, seed=seed, start_stage=start_stage)
-
-
-def _set_time_limit(env, ep: Mapping) -> None:
-    """Give ``env`` the episode's ``steps_per_stage`` (the environment's own default when the
-    spec has none) before its reset: the task reads it when the episode starts."""
-    from osil.stacking.task import STEPS_PER_STAGE
-
-    sps = ep.get("steps_per_stage")
-    env.task.steps_per_stage = STEPS_PER_STAGE if sps is None else int(sps)
-
-
-def _num_blocks(ep: dict) -> int:
-    return int(ep["blocks"]) if "blocks" in ep else Layout.parse(ep["layout"]).num_blocks
-
-
-def run_lockstep(
-    actor: _Actor,
-    episodes: Sequence[dict],
-    batch_envs: int = 16,
-    record: bool = False,
-    labeller=None,
-    expert_beta: float = 0.0,
-) -> tuple[list[dict], dict]:
-    """Run ``episodes`` (dicts: ``layout``, ``seed``, ``start_stage``, ``one_stage``, plus any
-    metadata copied to the row) with up to ``batch_envs`` environments stepped together.
-
-    ``record=True`` also returns each episode's visited observations, executed actions and the
-    scripted demonstrator's noise-free label of every visited state (for DAgger), under
-    ``row["trajectory"]``; ``labeller`` (a ``DemoParams``) tunes that demonstrator
-    (default ``LABELLER_PARAMS``). ``expert_beta > 0`` (DAgger's mixture policy, Ross et al.
-    2011): at each step of a recorded episode the labeller's action is executed instead of the
-    policy's with this probability (drawn from a generator seeded by the episode's seed).
-
-    Returns (rows in episode order, timing stats: ``policy_s``, ``env_s``, ``steps``, ``calls``).
-    """
-    from osil.stacking.demonstrator import LABELLER_PARAMS, ScriptedPolicy
-
-    # Episodes start grouped by block count (rows still come back in episode order), and a
-    # finished environment waits for the next episode with as many blocks, whatever its layout
-    # (``StackingTask.set_layout``): building one costs ~0.2 s, and an evaluation over 36
-    # layouts at 16 lockstep slots builds 112 (557 if each environment served one layout). An
-    # environment no episode left can use is closed, not pooled (~500 kept environments held
-    # 10-13 GB), so about two block counts' worth are alive at a time.
-    pending = sorted(range(len(episodes)), key=lambda e: (_num_blocks(episodes[e]), e))[::-1]
-    free_envs: dict[int, list] = {}
-    left = Counter(_num_blocks(ep) for ep in episodes)  # episodes not yet started, per count
-
-    def _close(env) -> None:
-        close = getattr(env, "close", None)
-        if close is not None:
-            close()
-    slots: dict[int, dict] = {}  # slot -> state
-    rows: list[dict | None] = [None] * len(episodes)
-    stats = {"policy_s": 0.0, "env_s": 0.0, "steps": 0, "calls": 0}
-
-    def start(slot: int) -> None:
-        e = pending.pop()
-        ep = episodes[e]
-        k = int(ep.get("start_stage", 0))
-        n = _num_blocks(ep)
-        pool = free_envs.setdefault(n, [])
-        left[n] -= 1
-        if pool:
-            env = pool.pop()
-            env.task.set_layout(ep["layout"])
-            env.random_state.seed(int(ep["seed"]) % (2**32))
-        else:
-            env = _new_env(ep["layout"], int(ep["seed"]) % (2**32), k)
-        if not left[n]:
-            while pool:
-                _close(pool.pop())
-        env.task.set_start_stage(k)
-        _set_time_limit(env, ep)
-        ts = env.reset()
-        task = env.task
-        limit = task.steps_per_stage if ep.get("one_stage") else task.time_limit_steps
-        st = {"e": e, "env": env, "ts": ts, "steps": 0, "limit": limit, "start": k,
-              "best": task.stages_completed(), "boundaries": []}
-        if record:
-            st["obs"] = [ts.observation]
-            st["actions"] = []
-            st["labeller"] = ScriptedPolicy.for_env(
-                env, params=LABELLER_PARAMS if labeller is None else labeller)
-            if expert_beta > 0:
-                st["mix_rng"] = np.random.default_rng([int(ep["seed"]) % (2**32), _MIX_STREAM])
-        slots[slot] = st
-        actor.begin(slot, e, env, ep)
-
-    def finish(slot: int) -> None:
-        st = slots.pop(slot)
-        ep, env = episodes[st["e"]], st["env"]
-        task = env.task
-        done = task.stages_completed()
-        timed_out = st["steps"] >= st["limit"]
-        if ep.get("one_stage"):
-            success = done >= st["start"] + 1
-            outcome = SUCCESS if success else task.outcome(timed_out=timed_out).value
-            if not success and outcome == SUCCESS:  # cannot happen; keep the classes consistent
-                outcome = Outcome.RECOVERABLE.value
-        else:
-            outcome = task.outcome(timed_out=timed_out).value
-            success = outcome == SUCCESS
-        row = {k: v for k, v in ep.items() if k not in ("demo", "layout_obj")}
-        row.update(outcome=outcome, success=bool(success), steps=st["steps"],
-                   stages_completed=int(done), stage_ends=list(st["boundaries"]))
-        if record:
-            obs = st["obs"]
-            labels = [st["labeller"].act(o) for o in obs[:-1]]
-            row["trajectory"] = {
-                "observations": {k: np.stack([o[k] for o in obs]) for k in obs[0]},
-                "actions": np.asarray(st["actions"], np.float32).reshape(-1, 4),
-                "labels": np.asarray(labels, np.float32).reshape(-1, 4),
-            }
-        rows[st["e"]] = row
-        n = _num_blocks(ep)
-        if left[n]:
-            free_envs.setdefault(n, []).append(env)
-        else:
-            _close(env)
-
-    for slot in range(min(batch_envs, len(pending))):
-        start(slot)
-    while slots:
-        active = sorted(slots)
-        tic = time.perf_counter()
-        actions = actor.act(active, [slots[s]["e"] for s in active],
-                            [slots[s]["ts"].observation for s in active])
-        stats["policy_s"] += time.perf_counter() - tic
-        stats["calls"] += 1
-        tic = time.perf_counter()
-        for s, a in zip(active, actions):
-            st = slots[s]
-            a = np.asarray(a, np.float32)
-            if record and expert_beta > 0 and st["mix_rng"].random() < expert_beta:
-                a = st["labeller"].act(st["ts"].observation)
-            st["ts"] = st["env"].step(a)
-            st["steps"] += 1
-            stats["steps"] += 1
-            if record:
-                st["actions"].append(a)
-                st["obs"].append(st["ts"].observation)
-            task = st["env"].task
-            one = episodes[st["e"]].get("one_stage")
-            done = task.stages_completed() if (one or record) else st["best"]
-            while done > st["best"]:
-                st["best"] += 1
-                if st["best"] > st["start"]:
-                    st["boundaries"].append(st["steps"])
-            one_done = one and done >= st["start"] + 1
-            if st["ts"].last() or st["steps"] >= st["limit"] or one_done:
-                finish(s)
-                if pending:
-                    start(s)
-        stats["env_s"] += time.perf_counter() - tic
-    return rows, stats  # type: ignore[return-value]
-
-
 def _run_job(job: dict, shared: dict) -> tuple[list[dict], dict]:
     """Worker: one chunk of episodes with the call's actor (``shared``: spec and labeller)."""
     set_torch_threads(job.get("threads", 1))
     actor = shared["spec"].actor(job["episodes"])
-    return run_lockstep(actor, job["episodes"], job["batch_envs"], job.get("record", False),
-                        shared.get("labeller"), job.get("expert_beta", 0.0))
+    return lockstep.run_lockstep(actor, job["episodes"], job["batch_envs"],
+                                 job.get("record", False), shared.get("labeller"),
+                                 job.get("expert_beta", 0.0))
 
 
 def run_episodes(spec, episodes: list[dict], *, workers: int = 1, batch_envs: int = 16,
@@ -405,7 +225,7 @@ def make_episodes(
     set per stage start ``k``. An episode's seed depends on its task, ``e`` and ``k`` only.
     ``steps_per_stage``: the time limit per stage of every episode (an int >= 1; None: the
     environment's ``STEPS_PER_STAGE``), kept in the spec and so in its result row."""
-    from osil.stacking.task import STEPS_PER_STAGE
+    from osil.stacking.world.task import STEPS_PER_STAGE
     from osil.validate import check_int
 
     sps = STEPS_PER_STAGE if steps_per_stage is None else check_int(
@@ -516,7 +336,7 @@ def success_table(df: pd.DataFrame, by: Sequence[str] = ("split", "stages")) -> 
 
 def outcome_breakdown(df: pd.DataFrame, by: str = "stages") -> pd.DataFrame:
     """Percent of episodes per outcome class (appendix B.4, Tables 7-11)."""
-    from osil.stacking.dataset import breakdown_by
+    from osil.stacking.data.dataset import breakdown_by
 
     return breakdown_by(df, by)
 
@@ -528,7 +348,7 @@ class StagewiseCallback(Callback):
     added to the epoch's row as ``stage{s}_success`` and ``stagewise_success`` (all stages).
 
     The episodes are evaluated only: DAgger's states come from whole-episode rollouts
-    (:mod:`osil.stacking.dagger`), not from these stage-wise trajectories as in the paper's B.5
+    (:mod:`.dagger`), not from these stage-wise trajectories as in the paper's B.5
     (a documented deviation).
     """
 
@@ -574,6 +394,6 @@ def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
 __all__ = [
     "NetSpec", "PART_EPISODES", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
     "episodes_per_cell", "evaluate_stagewise", "make_episodes", "outcome_breakdown",
-    "run_episodes", "run_episodes_in_parts", "run_lockstep", "stagewise_curves",
+    "run_episodes", "run_episodes_in_parts", "stagewise_curves",
     "stagewise_episodes", "success_table",
 ]

@@ -2,7 +2,7 @@
 
 * :func:`collate_demos` / :func:`collate_obs`: :class:`osil.data.hdf5.Demo` (``obs/block_rel``
   ``(T+1, N, 3)``, ``obs/gripper_state`` ``(T+1, 2)``) -> the network's padded
-  :class:`~osil.stacking.network.Demo` / :class:`~osil.stacking.network.Observation`. The block
+  :class:`~.network.DemoBatch` / :class:`~.network.Observation`. The block
   axis stays in label order in both (slot i = block i of the layout), so the current state and
   the demonstration are aligned block by block; a batch mixing block counts is padded and masked.
 * :class:`PairSampler`: the paired sampling of section 3.3 (tasks with replacement; one
@@ -29,37 +29,26 @@ import numpy as np
 import torch
 
 from osil.config import seed_for
-from osil.data.hdf5 import Demo as StoredDemo
+from osil.data.hdf5 import StoredDemo
 from osil.data.sampler import PairedBatch, PairedSampler
-from osil.stacking import network as N
-
-BLOCK_KEY = "block_rel"
-ROBOT_KEY = "gripper_state"
-TARGET_KEY = "actions_clean"
-# What the policy side reads of a demonstration (training pairs, conditioning, evaluation,
-# DAgger): ``experiment.load_data`` keeps only these in memory (2.6x fewer bytes per step at
-# 8 blocks than all five observations).
-DEMO_OBS_KEYS = (BLOCK_KEY, ROBOT_KEY)
-DEMO_EXTRAS = (TARGET_KEY, "actions_discrete", "stage_ends")
-
-
-def policy_view(demos: Mapping[str, Sequence[StoredDemo]]) -> dict[str, list[StoredDemo]]:
-    """``demos`` with only :data:`DEMO_OBS_KEYS` and :data:`DEMO_EXTRAS` (the arrays shared,
-    not copied): what :func:`experiment.load_data` holds, for demonstrations made in memory
-    (DAgger rollouts)."""
-    return {task: [StoredDemo({k: d.obs[k] for k in DEMO_OBS_KEYS}, d.actions,
-                              {k: d.extras[k] for k in DEMO_EXTRAS}, d.attrs) for d in ds]
-            for task, ds in demos.items()}
-
+from osil.stacking.data.dataset import (
+    BLOCK_KEY,
+    DEMO_EXTRAS,
+    DEMO_OBS_KEYS,
+    ROBOT_KEY,
+    TARGET_KEY,
+    policy_view,
+)
+from osil.stacking.learning import network
 
 # ------------------------------------------------------------------------------ collation
 
 def collate_demos(
     demos: Sequence[StoredDemo], num_blocks: int | None = None, device=None
-) -> tuple[N.Demo, torch.Tensor]:
+) -> tuple[network.DemoBatch, torch.Tensor]:
     """Pad ``B`` stored demonstrations to ``T = max frames`` and ``N = max blocks``.
 
-    Returns the network's :class:`~osil.stacking.network.Demo` (all ``T+1`` frames of each,
+    Returns the network's :class:`~.network.DemoBatch` (all ``T+1`` frames of each,
     real frames first) and ``stage_ends (B, S)`` long padded with -1 (frame indices).
     """
     B = len(demos)
@@ -85,7 +74,7 @@ def collate_demos(
         if len(se) == 0:
             ends[b, 0] = t - 1  # no recorded stage end: the final frame
     dev = torch.device(device) if device is not None else torch.device("cpu")
-    demo = N.Demo(
+    demo = network.DemoBatch(
         torch.from_numpy(blocks).to(dev), torch.from_numpy(robot).to(dev),
         torch.from_numpy(mask).to(dev), torch.from_numpy(bmask).to(dev),
     )
@@ -97,7 +86,7 @@ def collate_obs(
     gripper_state: Sequence[np.ndarray] | np.ndarray,
     num_blocks: int,
     device=None,
-) -> N.Observation:
+) -> network.Observation:
     """Current states (each ``(n_i, 3)`` blocks, ``(2,)`` gripper) padded to ``num_blocks``
     slots (the padded slots are masked by their demonstration's block mask)."""
     B = len(block_rel)
@@ -106,7 +95,7 @@ def collate_obs(
         blocks[i, : len(x)] = x
     robot = np.asarray(np.stack(gripper_state), np.float32).reshape(B, 2)
     dev = torch.device(device) if device is not None else torch.device("cpu")
-    return N.Observation(torch.from_numpy(blocks).to(dev), torch.from_numpy(robot).to(dev))
+    return network.Observation(torch.from_numpy(blocks).to(dev), torch.from_numpy(robot).to(dev))
 
 
 # ------------------------------------------------------------------------------ sampling
@@ -139,7 +128,7 @@ class PairSampler(PairedSampler):
             raise ValueError(f"unknown batch grouping {grouping!r}: choose one of {GROUPINGS}")
         groups = None
         if grouping == "stages":
-            from osil.stacking.layouts import Layout
+            from osil.stacking.world.layouts import Layout
 
             groups = {t: Layout.parse(t.replace("_", " ")).num_stages for t in demos}
         super().__init__(demos, batch_tasks, pairs_per_demo, step_extras=step_extras,
@@ -148,9 +137,9 @@ class PairSampler(PairedSampler):
 
 @dataclass
 class TrainBatch:
-    demo: N.Demo
+    demo: network.DemoBatch
     stage_ends: torch.Tensor
-    obs: N.Observation
+    obs: network.Observation
     demo_index: torch.Tensor
     target: torch.Tensor  # (B_obs, 4) float: noise-free actions
     seed: int  # temporal dropout generator seed
@@ -158,10 +147,10 @@ class TrainBatch:
     def to(self, device) -> TrainBatch:
         d = self.demo
         return TrainBatch(
-            N.Demo(d.blocks.to(device), d.robot.to(device), d.mask.to(device),
+            network.DemoBatch(d.blocks.to(device), d.robot.to(device), d.mask.to(device),
                    d.block_mask.to(device)),
             self.stage_ends.to(device),
-            N.Observation(self.obs.blocks.to(device), self.obs.robot.to(device)),
+            network.Observation(self.obs.blocks.to(device), self.obs.robot.to(device)),
             self.demo_index.to(device), self.target.to(device), self.seed,
         )
 
@@ -189,7 +178,7 @@ def make_batch_fn(sampler: PairSampler):
     return batch_fn
 
 
-def loss_fn(model: N.StackingPolicyNet, batch: TrainBatch) -> torch.Tensor:
+def loss_fn(model: network.StackingPolicyNet, batch: TrainBatch) -> torch.Tensor:
     """The head's loss (CE over bins of the clean action, or l2) on one batch; the
     observations' last grip command goes along for ``grip_switch_weight``."""
     dev = next(model.parameters()).device
@@ -203,8 +192,8 @@ def loss_fn(model: N.StackingPolicyNet, batch: TrainBatch) -> torch.Tensor:
 # ------------------------------------------------------------------------------ acting
 
 @torch.no_grad()
-def embed_each(net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int,
-               seeds: Sequence[int], device=None) -> N.DemoEmbedding:
+def embed_each(net: network.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int,
+               seeds: Sequence[int], device=None) -> network.DemoEmbedding:
     """The demonstration embeddings of ``demos``, each computed on its own (unpadded) with its
     ``copies`` downsamplings drawn from a generator seeded by its own seed, then stacked
     copy-major (row ``k*B + b``) and padded to the most frames and blocks among them.
@@ -230,7 +219,7 @@ def embed_each(net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: in
         h[rows, :t, :k] = p.h
         time_mask[rows, :t] = p.time_mask
         block_mask[rows, :k] = p.block_mask
-    return N.DemoEmbedding(h, time_mask, block_mask, K)
+    return network.DemoEmbedding(h, time_mask, block_mask, K)
 
 
 # The l2 head acts in float64 and rounds its action to float32 at the end. A batched forward's
@@ -247,7 +236,7 @@ class LearnedPolicy:
     """Greedy policy of a trained network, conditioned on one demonstration per environment.
 
     Args:
-        net: the trained :class:`~osil.stacking.network.StackingPolicyNet` (put in eval mode).
+        net: the trained :class:`~.network.StackingPolicyNet` (put in eval mode).
         demos: the conditioning demonstrations (one per environment slot).
         copies: ensemble size K for temporal dropout ("full" conditioning; 1 otherwise).
         seed: seeds the K downsamplings of slot i with ``seed_for(seed, "slot", i)``, unless
@@ -264,7 +253,8 @@ class LearnedPolicy:
     evaluation mixes 2- and 10-block tasks and 1- and 2-stage demonstrations.
     """
 
-    def __init__(self, net: N.StackingPolicyNet, demos: Sequence[StoredDemo], copies: int = 10,
+    def __init__(self, net: network.StackingPolicyNet, demos: Sequence[StoredDemo],
+                 copies: int = 10,
                  seed: int = 0, seeds: Sequence[int] | None = None,
                  act_dtype: torch.dtype | None = None):
         self.net = net.eval()
@@ -278,9 +268,12 @@ class LearnedPolicy:
                              "seed per demonstration slot")
         e = embed_each(net, demos, copies, seeds, self.device)  # exact per demonstration
         self.act_dtype = act_dtype = act_dtype or ACT_DTYPE[net.config.action_head]
-        self._act_net = (net if act_dtype == next(net.parameters()).dtype
+        # the network of the per-step passes, in ``act_dtype`` (its attention maps are the
+        # last step's)
+        self.acting_net = (net if act_dtype == next(net.parameters()).dtype
                          else copy.deepcopy(net).to(act_dtype).eval())
-        self.embedding = N.DemoEmbedding(e.h.to(act_dtype), e.time_mask, e.block_mask, e.copies)
+        self.embedding = network.DemoEmbedding(e.h.to(act_dtype), e.time_mask, e.block_mask,
+                                               e.copies)
         self.num_blocks = self.embedding.h.shape[2]
         e = self.embedding
         # per embedding row: 1 + the last real frame / block (what a slot's pass must keep)
@@ -302,7 +295,7 @@ class LearnedPolicy:
         rows = (torch.arange(e.copies, device=self.device)[:, None] * len(self)
                 + di[None, :]).reshape(-1)  # (K*n,) the embedding rows these slots read
         t, nb = int(self._frames[rows].max()), int(self._blocks[rows].max())
-        emb = N.DemoEmbedding(e.h[:, :t, :nb], e.time_mask[:, :t], e.block_mask[:, :nb],
+        emb = network.DemoEmbedding(e.h[:, :t, :nb], e.time_mask[:, :t], e.block_mask[:, :nb],
                               e.copies)  # (K*B, t, nb, D) views: only what these slots use
         too_many = [i for i, o in enumerate(observations) if len(o[BLOCK_KEY]) > nb]
         if too_many:
@@ -312,8 +305,8 @@ class LearnedPolicy:
                              "observation with the slot (index) of its own demonstration")
         obs = collate_obs([o[BLOCK_KEY] for o in observations],
                           [o[ROBOT_KEY] for o in observations], nb, self.device)
-        obs = N.Observation(obs.blocks.to(self.act_dtype), obs.robot.to(self.act_dtype))
-        a = self._act_net.act(emb, obs, di)  # (n, 4)
+        obs = network.Observation(obs.blocks.to(self.act_dtype), obs.robot.to(self.act_dtype))
+        a = self.acting_net.act(emb, obs, di)  # (n, 4)
         return np.clip(a.cpu().numpy().astype(np.float32), -1.0, 1.0)
 
 
@@ -323,14 +316,15 @@ def _extent(mask: torch.Tensor) -> torch.Tensor:
     return (mask * pos).amax(1)  # (R,)
 
 
-def build_net(config: N.StackingNetConfig, demos: Mapping[str, Sequence[StoredDemo]],
-              seed: int, batch_tasks: int = 8, pairs_per_demo: int = 8) -> N.StackingPolicyNet:
+def build_net(config: network.StackingNetConfig, demos: Mapping[str, Sequence[StoredDemo]],
+              seed: int, batch_tasks: int = 8, pairs_per_demo: int = 8
+              ) -> network.StackingPolicyNet:
     """A fresh network with the data-dependent weight-norm init on one training batch."""
     from osil.nn.weightnorm import data_dependent_init
 
     with torch.random.fork_rng():
         torch.manual_seed(seed)
-        net = N.StackingPolicyNet(config)
+        net = network.StackingPolicyNet(config)
     rng = np.random.default_rng(seed)
     batch = make_batch_fn(PairSampler(demos, batch_tasks, pairs_per_demo))(rng)
     g = torch.Generator().manual_seed(seed)

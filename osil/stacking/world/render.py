@@ -154,8 +154,8 @@ def lettered_key_frames(layout: str, seed: int, noise_std: float = 0.0, height: 
     ``RuntimeError`` without offscreen GL."""
     from dm_control.mujoco.engine import Camera
 
-    from osil.stacking.demonstrator import ScriptedPolicy
-    from osil.stacking.task import load
+    from osil.stacking.world.demonstrator import ScriptedPolicy
+    from osil.stacking.world.task import load
 
     rng = np.random.default_rng(seed)
     env = load(layout, seed=rng)

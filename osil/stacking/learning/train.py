@@ -1,10 +1,10 @@
 """Train one block-stacking method (cached, resumable), in one process or data-parallel.
 
-    python -m osil.stacking.train --scale ci --method bc
-    python -m torch.distributed.run --nproc-per-node 2 -m osil.stacking.train \\
+    python -m osil.stacking.learning.train --scale ci --method bc
+    python -m torch.distributed.run --nproc-per-node 2 -m osil.stacking.learning.train \\
         --scale small --method dagger [--set torch_threads=1] [--evaluate]
 
-Under ``torchrun`` every process runs this module; :func:`osil.stacking.experiment.train_method`
+Under ``torchrun`` every process runs this module; :func:`.training.train_method`
 then trains with :class:`osil.distributed.DistributedTrainer` (gloo on the CPU, NCCL on CUDA).
 A finished run is read back from the cache (nothing trains); a killed one resumes from its last
 checkpoint when launched again with the same arguments and the same number of processes.
@@ -37,7 +37,7 @@ def parser() -> argparse.ArgumentParser:
     from osil.stacking.methods import METHODS
 
     p = argparse.ArgumentParser(
-        prog="python -m osil.stacking.train",
+        prog="python -m osil.stacking.learning.train",
         description="Train one block-stacking method (cached, resumable); under torchrun, "
                     "data-parallel over its processes.")
     p.add_argument("--scale", required=True, choices=SCALES,
@@ -57,37 +57,41 @@ def main(argv: list[str] | None = None) -> int:
     p = parser()
     args = p.parse_args(argv)
 
-    from osil import distributed as D
+    from osil import distributed
     from osil.config import load_config
-    from osil.stacking import experiment as X
+    from osil.stacking.learning import experiment, sharding, training
+    from osil.stacking.learning.runs import Run
 
     try:
         cfg = load_config("stacking", args.scale, **dict(args.overrides))
-        world = D.world_size()
+        world = distributed.world_size()
         if world > 1:
-            X.check_world_size(cfg, world)
-        D.init_from_env()
+            sharding.check_world_size(cfg, world)
+        distributed.init_from_env()
     except (TypeError, ValueError) as exc:
         p.error(str(exc))
     progress = not args.no_progress
     try:
         # rank 0 collects missing data first; the others then read its files
-        data = D.main_first(lambda: X.load_data(cfg, progress and D.is_main()))
-        result = X.train_method(cfg, args.method, data, progress=progress)
-        if D.is_main():
+        run = Run.of(cfg)  # after joining the process group: the key holds the world size
+        data = distributed.main_first(
+            lambda: experiment.load_data(run, progress and distributed.is_main()))
+        result = training.train_method(run, args.method, data, progress=progress)
+        if distributed.is_main():
             last = result.history.iloc[-1]
-            path = X.checkpoint_path(cfg, args.method, X.rounds_of(cfg, args.method))
-            print(f"{args.method}: {int(last['iteration'])} iterations on {D.world_size()} "
+            path = run.checkpoint_path(args.method, run.rounds_of(args.method))
+            print(f"{args.method}: {int(last['iteration'])} iterations on "
+                  f"{distributed.world_size()} "
                   f"process(es), final epoch loss {last['loss']:.4f}, "
                   f"{result.train_seconds / 60:.1f} min of training; checkpoint {path}",
                   flush=True)
             if args.evaluate:
-                from osil.stacking import evaluation as EV
+                from osil.stacking.learning import evaluation
 
-                df = X.evaluate_method(cfg, args.method, result.net, data, progress)
-                print(EV.success_table(df).to_string(), flush=True)
+                df = experiment.evaluate_method(run, args.method, result.net, data, progress)
+                print(evaluation.success_table(df).to_string(), flush=True)
     finally:
-        D.shutdown()
+        distributed.shutdown()
     return 0
 
 

@@ -30,26 +30,44 @@ stored; their count is kept per demonstration (``attempts``).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from osil.config import StackingDataConfig, config_dict, config_hash, seed_for
+from osil.config import config_dict, config_hash, seed_for
 from osil.data.collect import collect_sharded
-from osil.data.hdf5 import Demo, DemoFile
+from osil.data.hdf5 import DemoFile, StoredDemo
 from osil.executor import run_jobs
 from osil.io import cache_dir
 from osil.provenance import code_version
-from osil.stacking.layouts import Layout, train_test_split
-from osil.stacking.outcomes import Outcome
+from osil.stacking.config import StackingDataConfig
+from osil.stacking.world.layouts import Layout, train_test_split
+from osil.stacking.world.outcomes import Outcome
 from osil.stats import Rate
 
 FAMILY = "stacking"
 SPLITS = ("train", "heldout")
 OBS_KEYS = ("block_rel", "gripper_state", "block_pos", "block_quat", "gripper_pos")
 OUTCOME_ORDER = [o.value for o in Outcome]
+# The arrays of a stored demonstration that the policies read (training pairs, conditioning,
+# evaluation, DAgger): the learning code loads only these (2.6x fewer bytes per step at 8 blocks
+# than all five observations).
+BLOCK_KEY = "block_rel"
+ROBOT_KEY = "gripper_state"
+TARGET_KEY = "actions_clean"
+DEMO_OBS_KEYS = (BLOCK_KEY, ROBOT_KEY)
+DEMO_EXTRAS = (TARGET_KEY, "actions_discrete", "stage_ends")
+
+
+def policy_view(demos: Mapping[str, Sequence[StoredDemo]]) -> dict[str, list[StoredDemo]]:
+    """``demos`` with only :data:`DEMO_OBS_KEYS` and :data:`DEMO_EXTRAS` (the arrays shared,
+    not copied): what the learning code holds, also for demonstrations made in memory (DAgger
+    rollouts)."""
+    return {task: [StoredDemo({k: d.obs[k] for k in DEMO_OBS_KEYS}, d.actions,
+                        {k: d.extras[k] for k in DEMO_EXTRAS}, d.attrs) for d in ds]
+            for task, ds in demos.items()}
 
 
 def task_name(layout: Layout | str) -> str:
@@ -88,9 +106,9 @@ def layouts_for(cfg: StackingDataConfig) -> dict[str, list[Layout]]:
 
 # ------------------------------------------------------------------------------ collection
 
-def episode_to_demo(ep: dict, bins: Sequence[int], attrs: dict, clean=None) -> Demo:
-    """A :func:`osil.stacking.demonstrator.run_episode` result as a :class:`Demo`."""
-    from osil.stacking.actions import discretise
+def episode_to_demo(ep: dict, bins: Sequence[int], attrs: dict, clean=None) -> StoredDemo:
+    """A :func:`osil.stacking.world.demonstrator.run_episode` result as a :class:`Demo`."""
+    from osil.stacking.world.actions import discretise
 
     start = ep["observations"]["block_rel"].shape[0] - ep["actions"].shape[0] - 1
     assert start == 0
@@ -100,7 +118,7 @@ def episode_to_demo(ep: dict, bins: Sequence[int], attrs: dict, clean=None) -> D
     }
     if clean is not None:
         extras["actions_clean"] = np.asarray(clean, dtype=np.float32)
-    return Demo(
+    return StoredDemo(
         obs={k: np.asarray(ep["observations"][k], dtype=np.float32) for k in OBS_KEYS},
         actions=np.asarray(ep["actions"], dtype=np.float32),
         extras=extras,
@@ -115,7 +133,7 @@ def _clean_actions(policy, observations) -> np.ndarray:
     return np.stack([policy.act({k: v[t] for k, v in observations.items()}) for t in range(T)])
 
 
-class _Labelling:
+class Labelling:
     """A scripted policy that keeps the noise-free label of every action it takes (the same
     decision, so the labels equal :func:`_clean_actions` of the episode without deciding each
     state twice)."""
@@ -129,15 +147,15 @@ class _Labelling:
         return action
 
 
-def _collect_shard(shard: dict) -> dict[str, list[Demo]]:
+def collect_shard(shard: dict) -> dict[str, list[StoredDemo]]:
     """Worker: ``shard["count"]`` successful demonstrations of one layout."""
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     rng = np.random.default_rng(shard["seed"])
     env = load(shard["layout"], seed=rng)
     policy = ScriptedPolicy.for_env(env, noise_std=shard["noise_std"], rng=rng)
-    demos: list[Demo] = []
+    demos: list[StoredDemo] = []
     attempts = last = 0
     while len(demos) < shard["count"]:
         if attempts >= shard["max_attempts"]:
@@ -147,7 +165,7 @@ def _collect_shard(shard: dict) -> dict[str, list[Demo]]:
                 "max_attempts_per_demo"
             )
         attempts += 1
-        labelled = _Labelling(policy)
+        labelled = Labelling(policy)
         ep = run_episode(env, labelled, rng)
         if ep["success"]:
             demos.append(episode_to_demo(
@@ -173,7 +191,7 @@ def dataset_path(cfg: StackingDataConfig, split: str) -> Path:
     return cache_dir() / FAMILY / config_hash(data_key(cfg)) / f"{split}.h5"
 
 
-def _shards(cfg: StackingDataConfig, split: str) -> list[dict]:
+def collection_shards(cfg: StackingDataConfig, split: str) -> list[dict]:
     lays = layouts_for(cfg)
     if split == "train":
         jobs = [(lay, cfg.demos_per_task) for lay in lays["train"]]
@@ -199,7 +217,7 @@ def get_dataset(cfg: StackingDataConfig, split: str, progress: bool = True) -> P
     lays = layouts_for(cfg)
     all_lays = lays["train"] + (lays["test"] if split == "heldout" else [])
     return collect_sharded(
-        path, _shards(cfg, split), _collect_shard, family=FAMILY,
+        path, collection_shards(cfg, split), collect_shard, family=FAMILY,
         env_kwargs={"options": {}}, config={**config_dict(cfg), "split": split},
         config_hash=config_hash(data_key(cfg)),
         task_attrs={task_name(lay): {"layout": str(lay), "stages": lay.num_stages,
@@ -211,12 +229,12 @@ def get_dataset(cfg: StackingDataConfig, split: str, progress: bool = True) -> P
 def load_dataset(cfg: StackingDataConfig, split: str, progress: bool = True,
                  obs_keys: Sequence[str] | None = None, extras: Sequence[str] | None = None):
     """``{task: [Demo]}`` of the ``split`` file (collected first if needed); ``obs_keys`` /
-    ``extras``: only these (None: all; ``osil.stacking.policy.DEMO_OBS_KEYS`` / ``DEMO_EXTRAS``
+    ``extras``: only these (None: all; :data:`DEMO_OBS_KEYS` / :data:`DEMO_EXTRAS`
     are what the policies read)."""
     return DemoFile(get_dataset(cfg, split, progress), family=FAMILY).load_all(obs_keys, extras)
 
 
-def dataset_statistics(demos: dict[str, list[Demo]]) -> pd.DataFrame:
+def dataset_statistics(demos: dict[str, list[StoredDemo]]) -> pd.DataFrame:
     """Per number of stages: layouts, demonstrations, steps per demo, attempts per success."""
     rows = []
     for task, ds in demos.items():
@@ -235,8 +253,8 @@ def dataset_statistics(demos: dict[str, list[Demo]]) -> pd.DataFrame:
 # -------------------------------------------------------------- demonstrator evaluation
 
 def _demonstrator_job(job: dict) -> list[dict]:
-    from osil.stacking.demonstrator import ScriptedPolicy, run_episode
-    from osil.stacking.task import load
+    from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
+    from osil.stacking.world.task import load
 
     rng = np.random.default_rng(job["seed"])
     env = load(job["layout"], seed=rng)

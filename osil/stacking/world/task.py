@@ -1,15 +1,19 @@
 """The block-stacking composer task and its ``load`` entry point.
 
+One module (~700 lines) because it is one ``composer.Task``, as dm_control splits a task: it
+owns the action mapping, reward, success, termination and initialisation of the episode, and
+those share the task's physics handles; the entities own their MJCF (``entities.py``).
+
 ``load("ab cde", seed=0)`` returns a :class:`StackingEnvironment` (a ``composer.Environment``
 and so a ``dm_env.Environment``) whose task is a :class:`StackingTask`:
 
-* entities (``entities.py``): :class:`~osil.stacking.entities.TableArena`, one
-  :class:`~osil.stacking.entities.FetchArm` and ``B`` :class:`~osil.stacking.entities.Block`
+* entities (``entities.py``): :class:`~osil.stacking.world.entities.TableArena`, one
+  :class:`~.entities.FetchArm` and ``B`` :class:`~.entities.Block`
   props labelled ``a..``;
 * the initialiser :class:`BlockInitializer` places the blocks (or, after
   ``start_stage=k``, the first ``k`` stackings already done) on the table;
 * the task owns the action mapping, reward, success and termination (via
-  ``osil.stacking.outcomes``).
+  ``osil.stacking.world.outcomes``).
 
 Action (4,) in [-1, 1]: ``(dx, dy, dz, grip)``.  ``dx, dy, dz`` move the mocap target of the
 gripper by at most :data:`MAX_DELTA` metres per control step (relative to the current mocap
@@ -48,8 +52,8 @@ import numpy as np
 from dm_control import composer
 from dm_env import specs
 
-from osil.stacking import entities, outcomes
-from osil.stacking.layouts import Layout, LayoutError
+from osil.stacking.world import entities, outcomes
+from osil.stacking.world.layouts import Layout, LayoutError
 from osil.validate import check_action, check_float, check_int, check_seed
 from osil.validate import short_repr as _short
 

@@ -9,7 +9,7 @@ collection demonstrator's jump, see its comment; computed from the observation a
 store each rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the policy
 did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the
 earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
-conditioning on expert demonstrations (:class:`osil.stacking.policy.PairSampler` ``extra``).
+conditioning on expert demonstrations (:class:`.policy.PairSampler` ``extra``).
 
 Each distinct visited state is kept once (:func:`distinct_steps`): a policy that stalls repeats
 one state for the rest of the episode (measured: 87 of 240 round-1 rollouts timed out, most of
@@ -25,9 +25,9 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 
-from osil.data.hdf5 import Demo as StoredDemo
-from osil.stacking.actions import discretise
-from osil.stacking.evaluation import NetSpec, make_episodes, run_episodes_in_parts
+from osil.data.hdf5 import StoredDemo
+from osil.stacking.learning.evaluation import NetSpec, make_episodes, run_episodes_in_parts
+from osil.stacking.world.actions import discretise
 
 # A new state: some block moved by 1 mm relative to the gripper, the fingers by 1 mm, or the
 # grip command flipped (the network's inputs; mm is below what the policy resolves anyway).

@@ -12,7 +12,7 @@ import numpy as np
 from dm_control import composer, mjcf
 from dm_control.composer.observation import observable
 
-from osil.stacking import fetch
+from osil.stacking.world import fetch
 
 # ----------------------------------------------------------------------------- geometry
 TABLE_POS = (1.3, 0.75, 0.2)  # centre of the table box (as in the Fetch environments)

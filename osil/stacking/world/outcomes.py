@@ -81,12 +81,12 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
-from osil.stacking.layouts import Layout
+from osil.stacking.world.layouts import Layout
 
 ON_TABLE = -1  # resting_on code: the block rests on the table top
 UNSUPPORTED = -2  # resting_on code: grasped, in the air, leaning, off-centre or off the table
 
-DEFAULT_BLOCK_SIZE = 0.05  # cube edge (m); matches osil.stacking.entities.BLOCK_SIZE
+DEFAULT_BLOCK_SIZE = 0.05  # cube edge (m); matches osil.stacking.world.entities.BLOCK_SIZE
 DEFAULT_TABLE_Z = 0.4  # table top height (m) of the Fetch table (entities.TABLE_Z)
 # Table top extents (m) of the Fetch table: x 1.05..1.55, y 0.40..1.10 (entities.TABLE_*).
 DEFAULT_TABLE_XY_MIN = (1.05, 0.40)

@@ -1,0 +1,242 @@
+"""The one episode loop of the stacking policies: evaluation, DAgger's recorded rollouts and
+watching one episode all run here (:func:`run_lockstep`), each seeing what it needs through its
+actor and an :class:`EpisodeObserver`.
+
+* Lockstep: up to ``batch_envs`` environments run at once and the actor gives the actions of
+  all of them in ONE call (for a learned policy one network forward); a finished environment
+  is refilled with the next episode. Environments are reused per block count (reseeded, so an
+  episode is the same as in a fresh environment).
+* Time limit: an episode spec carries ``steps_per_stage`` (default the environment's
+  ``STEPS_PER_STAGE``): a full episode from stage ``k`` of an ``S``-stage task runs at most
+  ``steps_per_stage * (S - k)`` control steps, a one-stage episode ``steps_per_stage``. The
+  runner sets it on the environment before each reset, so a pooled environment never keeps
+  another episode's limit and the environment's own termination agrees with the runner's.
+
+The scripted demonstrator's data collection keeps its own loop
+(:func:`osil.stacking.world.demonstrator.run_episode`): it reuses one environment and one
+generator across a shard's attempts, which fixes the stored datasets' random streams.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from osil.stacking.world.layouts import Layout
+from osil.stacking.world.outcomes import Outcome
+
+SUCCESS = Outcome.SUCCESS.value
+
+
+class Actor:
+    """Acts for environment slots; ``begin`` is called when a slot starts episode ``e``."""
+
+    def begin(self, slot: int, e: int, env, episode: dict) -> None:
+        pass
+
+    def act(self, slots: list[int], episodes: list[int], observations: list[dict]) -> np.ndarray:
+        return np.zeros((len(slots), 4), np.float32)
+
+
+
+# ------------------------------------------------------------------------------ lockstep runner
+
+# Second seed word of an episode's expert-mixing generator (DAgger's mixture policy): a stream of
+# its own, independent of the environment's placements drawn from the same episode seed.
+_MIX_STREAM = 7
+
+
+class EpisodeObserver:
+    """What :func:`run_lockstep` shows an observer; override what you need. ``slot``: the
+    environment slot, ``e``: the episode's index in the list run."""
+
+    def begin(self, slot: int, e: int, env) -> None:
+        """Episode ``e`` has started in ``env`` (reset, before its first step)."""
+
+    def before_act(self, slots: list[int], envs: list) -> None:
+        """The policy is about to act for ``slots`` (their environments before the step)."""
+
+    def after_act(self, actor: Actor, slots: list[int]) -> None:
+        """The policy has acted for ``slots`` (its passes' state is the step's)."""
+
+    def end(self, slot: int, e: int, env, row: dict) -> None:
+        """Episode ``e`` has ended with ``row`` (``env`` after its last step)."""
+
+
+def _new_env(layout: str, seed: int, start_stage: int):
+    from osil.stacking.world.task import load
+
+    return load(layout, seed=seed, start_stage=start_stage)
+
+
+def _set_time_limit(env, ep: Mapping) -> None:
+    """Give ``env`` the episode's ``steps_per_stage`` (the environment's own default when the
+    spec has none) before its reset: the task reads it when the episode starts."""
+    from osil.stacking.world.task import STEPS_PER_STAGE
+
+    sps = ep.get("steps_per_stage")
+    env.task.steps_per_stage = STEPS_PER_STAGE if sps is None else int(sps)
+
+
+def _num_blocks(ep: dict) -> int:
+    return int(ep["blocks"]) if "blocks" in ep else Layout.parse(ep["layout"]).num_blocks
+
+
+def run_lockstep(
+    actor: Actor,
+    episodes: Sequence[dict],
+    batch_envs: int = 16,
+    record: bool = False,
+    labeller=None,
+    expert_beta: float = 0.0,
+    observer: EpisodeObserver | None = None,
+) -> tuple[list[dict], dict]:
+    """Run ``episodes`` (dicts: ``layout``, ``seed``, ``start_stage``, ``one_stage``, plus any
+    metadata copied to the row) with up to ``batch_envs`` environments stepped together.
+
+    ``record=True`` also returns each episode's visited observations, executed actions and the
+    scripted demonstrator's noise-free label of every visited state (for DAgger), under
+    ``row["trajectory"]``; ``labeller`` (a ``DemoParams``) tunes that demonstrator
+    (default ``LABELLER_PARAMS``). ``expert_beta > 0`` (DAgger's mixture policy, Ross et al.
+    2011): at each step of a recorded episode the labeller's action is executed instead of the
+    policy's with this probability (drawn from a generator seeded by the episode's seed).
+    ``observer`` (an :class:`EpisodeObserver`) sees every episode's start, every policy call and
+    every episode's end (watching one episode: its attention maps and frames); with one, every
+    episode's ``stage_ends`` are tracked.
+
+    Returns (rows in episode order, timing stats: ``policy_s``, ``env_s``, ``steps``, ``calls``).
+    """
+    from osil.stacking.world.demonstrator import LABELLER_PARAMS, ScriptedPolicy
+
+    # Episodes start grouped by block count (rows still come back in episode order), and a
+    # finished environment waits for the next episode with as many blocks, whatever its layout
+    # (``StackingTask.set_layout``): building one costs ~0.2 s, and an evaluation over 36
+    # layouts at 16 lockstep slots builds 112 (557 if each environment served one layout). An
+    # environment no episode left can use is closed, not pooled (~500 kept environments held
+    # 10-13 GB), so about two block counts' worth are alive at a time.
+    pending = sorted(range(len(episodes)), key=lambda e: (_num_blocks(episodes[e]), e))[::-1]
+    free_envs: dict[int, list] = {}
+    left = Counter(_num_blocks(ep) for ep in episodes)  # episodes not yet started, per count
+
+    def _close(env) -> None:
+        close = getattr(env, "close", None)
+        if close is not None:
+            close()
+    slots: dict[int, dict] = {}  # slot -> state
+    rows: list[dict | None] = [None] * len(episodes)
+    stats = {"policy_s": 0.0, "env_s": 0.0, "steps": 0, "calls": 0}
+
+    def start(slot: int) -> None:
+        e = pending.pop()
+        ep = episodes[e]
+        k = int(ep.get("start_stage", 0))
+        n = _num_blocks(ep)
+        pool = free_envs.setdefault(n, [])
+        left[n] -= 1
+        if pool:
+            env = pool.pop()
+            env.task.set_layout(ep["layout"])
+            env.random_state.seed(int(ep["seed"]) % (2**32))
+        else:
+            env = _new_env(ep["layout"], int(ep["seed"]) % (2**32), k)
+        if not left[n]:
+            while pool:
+                _close(pool.pop())
+        env.task.set_start_stage(k)
+        _set_time_limit(env, ep)
+        ts = env.reset()
+        task = env.task
+        limit = task.steps_per_stage if ep.get("one_stage") else task.time_limit_steps
+        st = {"e": e, "env": env, "ts": ts, "steps": 0, "limit": limit, "start": k,
+              "best": task.stages_completed(), "boundaries": []}
+        if record:
+            st["obs"] = [ts.observation]
+            st["actions"] = []
+            st["labeller"] = ScriptedPolicy.for_env(
+                env, params=LABELLER_PARAMS if labeller is None else labeller)
+            if expert_beta > 0:
+                st["mix_rng"] = np.random.default_rng([int(ep["seed"]) % (2**32), _MIX_STREAM])
+        slots[slot] = st
+        actor.begin(slot, e, env, ep)
+        if observer is not None:
+            observer.begin(slot, e, env)
+
+    def finish(slot: int) -> None:
+        st = slots.pop(slot)
+        ep, env = episodes[st["e"]], st["env"]
+        task = env.task
+        done = task.stages_completed()
+        timed_out = st["steps"] >= st["limit"]
+        if ep.get("one_stage"):
+            success = done >= st["start"] + 1
+            outcome = SUCCESS if success else task.outcome(timed_out=timed_out).value
+            if not success and outcome == SUCCESS:  # cannot happen; keep the classes consistent
+                outcome = Outcome.RECOVERABLE.value
+        else:
+            outcome = task.outcome(timed_out=timed_out).value
+            success = outcome == SUCCESS
+        row = {k: v for k, v in ep.items() if k not in ("demo", "layout_obj")}
+        row.update(outcome=outcome, success=bool(success), steps=st["steps"],
+                   stages_completed=int(done), stage_ends=list(st["boundaries"]))
+        if record:
+            obs = st["obs"]
+            labels = [st["labeller"].act(o) for o in obs[:-1]]
+            row["trajectory"] = {
+                "observations": {k: np.stack([o[k] for o in obs]) for k in obs[0]},
+                "actions": np.asarray(st["actions"], np.float32).reshape(-1, 4),
+                "labels": np.asarray(labels, np.float32).reshape(-1, 4),
+            }
+        rows[st["e"]] = row
+        if observer is not None:
+            observer.end(slot, st["e"], env, row)
+        n = _num_blocks(ep)
+        if left[n]:
+            free_envs.setdefault(n, []).append(env)
+        else:
+            _close(env)
+
+    for slot in range(min(batch_envs, len(pending))):
+        start(slot)
+    while slots:
+        active = sorted(slots)
+        if observer is not None:
+            observer.before_act(active, [slots[s]["env"] for s in active])
+        tic = time.perf_counter()
+        actions = actor.act(active, [slots[s]["e"] for s in active],
+                            [slots[s]["ts"].observation for s in active])
+        stats["policy_s"] += time.perf_counter() - tic
+        if observer is not None:
+            observer.after_act(actor, active)
+        stats["calls"] += 1
+        tic = time.perf_counter()
+        for s, a in zip(active, actions):
+            st = slots[s]
+            a = np.asarray(a, np.float32)
+            if record and expert_beta > 0 and st["mix_rng"].random() < expert_beta:
+                a = st["labeller"].act(st["ts"].observation)
+            st["ts"] = st["env"].step(a)
+            st["steps"] += 1
+            stats["steps"] += 1
+            if record:
+                st["actions"].append(a)
+                st["obs"].append(st["ts"].observation)
+            task = st["env"].task
+            one = episodes[st["e"]].get("one_stage")
+            track = one or record or observer is not None
+            done = task.stages_completed() if track else st["best"]
+            while done > st["best"]:
+                st["best"] += 1
+                if st["best"] > st["start"]:
+                    st["boundaries"].append(st["steps"])
+            one_done = one and done >= st["start"] + 1
+            if st["ts"].last() or st["steps"] >= st["limit"] or one_done:
+                finish(s)
+                if pending:
+                    start(s)
+        stats["env_s"] += time.perf_counter() - tic
+    return rows, stats  # type: ignore[return-value]
+
+
