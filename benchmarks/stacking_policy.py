@@ -39,7 +39,7 @@ from osil.nn import set_torch_threads
 def training_rate(threads: int, iters: int) -> float:
     from osil.nn.weightnorm import data_dependent_init
     from osil.stacking.learning.network import (
-        Demo,
+        DemoBatch,
         Observation,
         StackingNetConfig,
         StackingPolicyNet,
@@ -48,7 +48,7 @@ def training_rate(threads: int, iters: int) -> float:
     set_torch_threads(threads)
     torch.manual_seed(0)
     B, K, T, N = 8, 8, 1000, 10  # dropout 0.95 keeps 50 of 1000 steps
-    demo = Demo(torch.randn(B, T, N, 3) * 0.2, torch.randn(B, T, 2))
+    demo = DemoBatch(torch.randn(B, T, N, 3) * 0.2, torch.randn(B, T, 2))
     obs = Observation(torch.randn(B * K, N, 3) * 0.2, torch.randn(B * K, 2))
     di = torch.arange(B).repeat_interleave(K)
     target = torch.rand(B * K, 4) * 2 - 1
@@ -71,7 +71,7 @@ def training_rate(threads: int, iters: int) -> float:
 
 
 def mixed_length_demos(per_layout: int, layouts_per_stage: int = 2) -> dict:
-    """``{task: [Demo]}``: noisy scripted demonstrations (as collected) of the first
+    """``{task: [StoredDemo]}``: noisy scripted demonstrations (as collected) of the first
     ``layouts_per_stage`` training layouts of every stage count 1-7."""
     import numpy as np
 

@@ -35,7 +35,7 @@ STEPS_PER_STAGE = 55
 
 def synthetic_demos(per_task: int, max_stages: int = 7, layouts_per_stage: int = 2,
                     steps_per_stage: int = STEPS_PER_STAGE, seed: int = 0) -> dict:
-    """``{task: [Demo]}``: random demonstrations shaped like the collected ones (the first
+    """``{task: [StoredDemo]}``: random demonstrations shaped like the collected ones (the first
     ``layouts_per_stage`` training layouts of every stage count up to ``max_stages``; ``T`` =
     ``steps_per_stage`` x stages, stage ends evenly spaced), holding what the policies read."""
     from osil.data.hdf5 import StoredDemo

@@ -48,6 +48,8 @@ from multiprocessing import popen_spawn_posix, spawn
 from multiprocessing import util as mp_util
 from typing import Any
 
+from osil import provenance
+
 BACKENDS = ("local", "ray")
 ENV_BACKEND = "OSIL_EXECUTOR"
 ENV_ADDRESS = "OSIL_RAY_ADDRESS"
@@ -118,12 +120,16 @@ def _gather(results, total, progress, desc, on_done) -> list:
 
 
 class _Call:
-    """``fn(job)`` or ``fn(job, shared)``: picklable (the pool sends it with each job)."""
+    """``fn(job)`` or ``fn(job, shared)``: picklable (the pool sends it with each job), with the
+    sources the calling process keyed its results with (``provenance.keyed_sources``): a worker
+    that imported other code refuses the job (``provenance.SourceChangedError``)."""
 
     def __init__(self, fn: Callable, shared: Any):
         self.fn, self.shared, self.has_shared = fn, shared, shared is not None
+        self.sources = provenance.keyed_sources()
 
     def __call__(self, job):
+        provenance.check_sources(self.sources)
         return self.fn(job, self.shared) if self.has_shared else self.fn(job)
 
 
@@ -347,7 +353,8 @@ def ray_shutdown() -> None:
         ray.shutdown()
 
 
-def _ray_job(fn, job, shared, has_shared):
+def _ray_job(fn, job, shared, has_shared, sources):
+    provenance.check_sources(sources)  # as the local pool's workers do
     return fn(job, shared) if has_shared else fn(job)
 
 
@@ -364,7 +371,8 @@ def _run_ray(fn, jobs, workers, progress, shared, desc, on_done) -> list:
         remote = _REMOTE["job"] = ray.remote(num_cpus=1, max_retries=RAY_TASK_RETRIES,
                                              retry_exceptions=False)(_ray_job)
     ref = ray.put(shared) if shared is not None else None  # once per call, not once per job
-    refs = [remote.remote(fn, job, ref, shared is not None) for job in jobs]
+    sources = provenance.keyed_sources()
+    refs = [remote.remote(fn, job, ref, shared is not None, sources) for job in jobs]
     index = {r: i for i, r in enumerate(refs)}
     out: list = [None] * len(refs)
     bar = tqdm(total=len(refs), disable=not progress, leave=False, desc=desc)

@@ -141,7 +141,7 @@ class Outputs:
         moved into place."""
         import imageio.v2 as imageio
 
-        from osil.io import temp_path_for
+        from osil.io import DiskFullError, free_bytes, is_disk_full, temp_path_for
 
         if not len(frames):
             raise ValueError(f"video {name!r} has no frames")
@@ -149,14 +149,28 @@ class Outputs:
         reserved = temp_path_for(path)
         tmp = reserved.with_suffix(".mp4")  # ffmpeg picks the container by the suffix
         try:
-            imageio.mimsave(tmp, [_even(f) for f in frames], fps=fps, codec="libx264",
-                            quality=6, macro_block_size=1)
+            try:
+                imageio.mimsave(tmp, [_even(f) for f in frames], fps=fps, codec="libx264",
+                                quality=6, macro_block_size=1)
+            except (OSError, RuntimeError) as exc:
+                # ffmpeg reports a full device on its own stderr; here it is a broken pipe
+                if is_disk_full(exc) or free_bytes(tmp) < _NEARLY_FULL:
+                    raise DiskFullError(path) from exc
+                raise
+            if free_bytes(tmp) < _NEARLY_FULL:  # ffmpeg may fail on its trailer silently
+                raise DiskFullError(path)
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
             reserved.unlink(missing_ok=True)
         self._record([path.name], "video", caption)
         return path
+
+
+# Free bytes below which a video write is taken for one that met a full device: ffmpeg, which
+# writes the file itself, says so only on its stderr, and may even exit without an error when
+# only its trailer failed.
+_NEARLY_FULL = 1 << 20
 
 
 def _even(frame):

@@ -13,9 +13,12 @@ wrong values or failing inside the unpickler.
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import hashlib
 import os
 import pickle
+import shutil
 import struct
 import tempfile
 from collections.abc import Callable
@@ -55,20 +58,96 @@ def temp_path_for(path: str | Path) -> Path:
     return Path(tmp)
 
 
+class DiskFullError(OSError):
+    """A write that found no space left on its device. The message names the file, the space
+    left there and what to do; the write left no partial file (writes are atomic), and a long
+    job keeps its finished parts, so running it again after freeing space resumes it."""
+
+    def __init__(self, path: str | Path, free: int | None = None):
+        self.path = Path(path)
+        self.free = free_bytes(self.path) if free is None else int(free)
+        self.message = (
+            f"no space left on the device of {self.path} ({_size(self.free)} free there): "
+            "free some space, or point OSIL_CACHE_DIR (caches) or OSIL_FIGURES_DIR (figures) "
+            "at a larger disk, then run again; no partial file was kept, and a long job "
+            "resumes from its finished parts")
+        super().__init__(errno.ENOSPC, self.message, str(self.path))
+
+    def __str__(self) -> str:
+        return self.message
+
+    def __reduce__(self):  # rebuilt from its parts when it crosses a process pool
+        return type(self), (self.path, self.free)
+
+
+def free_bytes(path: str | Path) -> int:
+    """Bytes free on the device that holds ``path`` (or its nearest existing folder)."""
+    path = Path(path)
+    for folder in (path, *path.parents):
+        if folder.exists():
+            try:
+                return shutil.disk_usage(folder).free
+            except OSError:
+                return 0
+    return 0
+
+
+def _size(n: int) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB", "TiB"):
+        if n < 1024 or unit == "TiB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n} B"
+
+
+# errno 28 (ENOSPC) and 122 (EDQUOT, a full quota), and how the HDF5 library reports them
+_FULL_ERRNOS = {errno.ENOSPC, getattr(errno, "EDQUOT", 122)}
+_FULL_TEXT = ("No space left on device", "errno = 28", "Disk quota exceeded")
+
+
+def is_disk_full(exc: BaseException) -> bool:
+    """Whether ``exc`` (or an exception it was raised from) is a device or quota running out."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, DiskFullError):
+            return True
+        if isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS:
+            return True
+        if isinstance(exc, (OSError, RuntimeError)) and any(t in str(exc) for t in _FULL_TEXT):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+@contextlib.contextmanager
+def disk_full_as_error(path: str | Path):
+    """Turn a full device met while writing ``path`` into :class:`DiskFullError`."""
+    try:
+        yield
+    except DiskFullError:
+        raise
+    except (OSError, RuntimeError) as exc:
+        if is_disk_full(exc):
+            raise DiskFullError(path) from exc
+        raise
+
+
 def atomic_write_bytes(path: str | Path, data: bytes, *more: bytes) -> None:
     """Write ``data`` (then each of ``more``) to ``path`` so that readers see the old file or the
-    new one, never half."""
-    tmp = temp_path_for(path)
-    try:
-        with open(tmp, "wb") as f:
-            for chunk in (data, *more):
-                f.write(chunk)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    new one, never half; a full device raises :class:`DiskFullError` and leaves no file."""
+    with disk_full_as_error(path):
+        tmp = temp_path_for(path)
+        try:
+            with open(tmp, "wb") as f:
+                for chunk in (data, *more):
+                    f.write(chunk)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
 
 
 def atomic_write_text(path: str | Path, text: str) -> None:
@@ -93,6 +172,9 @@ class CorruptFileError(ValueError):
 
 
 CHECKED_MAGIC = b"OSILCHK1"
+# A header claiming more data than this (1 TiB) was damaged, not written: no osil file is that
+# long, so the file is not "truncated" but carries a broken length field.
+_MAX_PLAUSIBLE_BYTES = 1 << 40
 _HEADER = struct.Struct(f"<{len(CHECKED_MAGIC)}sQ32s")
 
 
@@ -123,6 +205,11 @@ def read_checked(path: str | Path) -> memoryview:
     _, length, digest = _HEADER.unpack_from(raw)
     payload = memoryview(raw)[_HEADER.size:]
     if len(payload) != length:
+        if hashlib.sha256(payload).digest() == digest or length > _MAX_PLAUSIBLE_BYTES:
+            # the data is whole (or no file is that long): the header's length is what broke
+            raise CorruptFileError(
+                path, f"has a damaged header (its length field is unreadable; the file holds "
+                f"{len(payload)} bytes of data)")
         what = "truncated" if len(payload) < length else "longer than written"
         raise CorruptFileError(
             path, f"is {what} ({len(payload)} bytes of data, its header says {length})")

@@ -65,6 +65,14 @@ CODE: dict[str, tuple[str, ...]] = {
     # the learning code plus the world they act in (the data key brings the data's own code)
     "stacking_policy": (*_STACKING_WORLD, "osil.stacking.world.demonstrator", *_STACKING_LEARNING,
                         "osil.config:seed_for"),
+    # notebook 04's own demonstrations (the first held-out slots, the relabellings): the code
+    # that picks their shards and seeds (the data key, part of their key, brings the rest)
+    "stacking_studies_data": ("osil.stacking.data.heldout", "osil.stacking.data.relabelled",
+                              "osil.config:seed_for"),
+    # notebook 04's relabelling evaluations: the learning code and the evaluation's own module
+    "stacking_studies": (*_STACKING_WORLD, "osil.stacking.world.demonstrator",
+                         *_STACKING_LEARNING, "osil.stacking.reports.relabelling",
+                         "osil.config:seed_for"),
     "particle_data": (*_PARTICLE, "osil.data.hdf5", "osil.config:seed_for"),
     "particle_policy": (*_PARTICLE, "osil.particle.models", "osil.nn.attention",
                         "osil.nn.weightnorm", "osil.nn", "osil.data.sampler", "osil.train",
@@ -98,6 +106,15 @@ NEUTRAL: dict[str, dict[str, str]] = {
                         "osil.distributed": "keyed by the run key (its source fingerprint "
                         "and the world size) for the runs that use it",
                         "osil.stats": "success intervals of tables, never cached"},
+    "stacking_studies_data": {
+        **_ALWAYS, **_DATA_KEYED, **_EXECUTOR, "osil.stacking.config": _CONFIGS,
+        "osil.stacking.data.splits": "the tasks of the config; the slots collected are keyed "
+        "by task name", **{m: "the world and the demonstrator, covered by the data key" for m in (
+            *_STACKING_WORLD, "osil.stacking.world.demonstrator", "osil.stacking.methods")},
+        "osil.stats": "success intervals of tables, never cached"},
+    "stacking_studies": {**_ALWAYS, **_DATA_KEYED, **_EXECUTOR, "osil.stacking.config": _CONFIGS,
+                         "osil.distributed": "keyed by the run key for the runs that use it",
+                         "osil.stats": "success intervals of tables, never cached"},
     "particle_data": {**_ALWAYS, "osil.particle.config": _CONFIGS,
                       **{m: "the training half of osil.particle.experiment" for m in (
                           "osil.particle.models", "osil.train", "osil.data.sampler", "osil.nn",
@@ -105,6 +122,55 @@ NEUTRAL: dict[str, dict[str, str]] = {
     "particle_policy": {**_ALWAYS, "osil.particle.config": _CONFIGS,
                         "osil.data.hdf5": "covered by the data key, part of the policy key"},
 }
+
+
+# Every osil module in no CODE kind, with the reason it may stay outside every key: only
+# modules that compute no cached result (plots, table formatting, orchestration of keyed work,
+# configs read by value). A test checks that every module is in a key or here, and that every
+# module that writes a cached result is in a key.
+_PACKAGE = "a package's docstring (and osil.stacking's lazy re-exports of world names)"
+UNKEYED: dict[str, str] = {
+    **{m: _PACKAGE for m in ("osil", "osil.data", "osil.particle", "osil.stacking",
+                             "osil.stacking.world", "osil.stacking.data",
+                             "osil.stacking.learning", "osil.stacking.reports")},
+    "osil.config": _ALWAYS["osil.config"],
+    "osil.io": "the checked file format and the atomic writes; a damaged file is refused",
+    "osil.provenance": _ALWAYS["osil.provenance"],
+    "osil.executor": _EXECUTOR["osil.executor"],
+    "osil.distributed": "its fingerprint is in the run key of every run that trains with it "
+                        "(world size > 1, osil.stacking.learning.runs)",
+    "osil.particle.config": _CONFIGS,
+    "osil.stacking.config": _CONFIGS,
+    "osil.figures": "writes figures and tables into figures/ with their manifest; never cached",
+    "osil.plotting": "draws figures; never cached",
+    "osil.reference": "the paper's numbers, printed beside ours only",
+    "osil.significance": "tests and intervals of tables; never cached",
+    "osil.claims": "verdicts on the paper's claims from tables; never cached",
+    "osil.notebooks": "the notebooks' guard on their parameters; never cached",
+    "osil.particle.budget": "runs osil.particle.experiment's keyed training in processes side "
+                            "by side and draws its curves; computes no result itself",
+    "osil.stacking.world.render": "pictures of episodes; never cached",
+    "osil.stacking.learning.shipped": "loads committed policies after checking their run key "
+                                      "(the key they were trained under) and writes them",
+    "osil.stacking.learning.train": "the command line of training.train_method (keyed)",
+    "osil.stacking.reports.tables": "table formatting; never cached",
+    "osil.stacking.reports.plots": "plotting; never cached",
+    "osil.stacking.reports.failures": "plotting of the outcome classes; never cached",
+    "osil.stacking.reports.workload": "counts what a run would do from its config; never cached",
+    "osil.stacking.reports.ensembles": "its evaluations are experiment.evaluate_method's, keyed "
+                                       "by every argument (weights, ensemble size, episodes); "
+                                       "the rest formats tables and plots",
+    "osil.stacking.reports.studies": "which held-out slots and episode notebook 04 reads (the "
+                                     "slots collected are keyed by their numbers)",
+    "osil.stacking.reports.watching": "watches one episode again (never cached) and replays a "
+                                      "stored demonstration, checked against the stored one",
+}
+
+
+def keyed_modules() -> set[str]:
+    """Every module some :data:`CODE` kind keys whole (``module:name`` entries key one name
+    of a module, not the module)."""
+    return {n for names in CODE.values() for n in names if ":" not in n}
 
 
 def _osil_imports(module: str) -> set[str]:
@@ -161,7 +227,8 @@ def source_fingerprint(source: str) -> str:
 
 
 class SourceChangedError(RuntimeError):
-    """A module's source file changed after this process imported osil."""
+    """A module's source file changed after this process imported osil, or after the process
+    that keyed a job computed its key (:func:`check_sources`)."""
 
 
 def _source_of(name: str) -> str:
@@ -195,11 +262,48 @@ def _package_versions() -> tuple[tuple[str, str], ...]:
     return tuple(out)
 
 
+# The fingerprint of every source this process has keyed a result with (module or
+# ``module:name`` -> fingerprint): what a worker must be running (:func:`check_sources`).
+_KEYED: dict[str, str] = {}
+
+
+def fingerprint(name: str) -> str:
+    """The fingerprint (:func:`source_fingerprint`) of module ``name`` (or ``module:name``) as
+    this process runs it, refused once its file changed after this process imported osil;
+    recorded as a source this process keys results with."""
+    fp = _KEYED.get(name)
+    if fp is None:
+        fp = _KEYED[name] = source_fingerprint(_source_of(name))
+    return fp
+
+
+def keyed_sources() -> dict[str, str]:
+    """What :func:`fingerprint` recorded: the sources behind every key this process made."""
+    return dict(_KEYED)
+
+
+def check_sources(expected: Mapping[str, str]) -> None:
+    """Refuse to compute a result under a key made from other code: every source in
+    ``expected`` (a parent's :func:`keyed_sources`) must have the same fingerprint here.
+
+    A worker process imports the files as they are when it starts; a module edited after the
+    parent computed a job's key, then imported by a fresh worker, would compute the job with
+    the edited code and store it under the old code's key. The check costs one parse of each
+    module per process (the fingerprints are recorded here too)."""
+    changed = [n for n, fp in sorted(expected.items()) if fingerprint(n) != fp]
+    if changed:
+        raise SourceChangedError(
+            f"{', '.join(changed)} changed after this run computed its cache keys: this worker "
+            "process imported the edited source, so its results would be stored under the old "
+            "code's key. Restart the run (in a notebook, restart the kernel) so that the keys "
+            "describe the code that runs.")
+
+
 @lru_cache(maxsize=None)
 def _code_version(names: tuple[str, ...]) -> str:
     h = hashlib.sha256()
     for name in sorted(set(names)):
-        h.update(name.encode() + b"\0" + source_fingerprint(_source_of(name)).encode() + b"\0")
+        h.update(name.encode() + b"\0" + fingerprint(name).encode() + b"\0")
     for pkg, version in _package_versions():
         h.update(f"{pkg}=={version}\0".encode())
     return h.hexdigest()[:16]

@@ -254,6 +254,30 @@ def test_checked_file_round_trip_and_its_errors(tmp_path):
         assert type(back) is type(e) and str(back) == str(e) and back.path == path
 
 
+def test_a_damaged_length_field_is_called_a_damaged_header(tmp_path):
+    """A flipped high byte of the header's length says "damaged header", not "truncated with
+    a header that says 8528496946260806429"; a real truncation still says truncated."""
+    import struct
+
+    from osil.io import CHECKED_MAGIC
+
+    path = tmp_path / "x.bin"
+    atomic_write_checked(path, b"0123456789" * 10)
+    raw = bytearray(path.read_bytes())
+    length_at = len(CHECKED_MAGIC)
+    raw[length_at + 7] ^= 0x76  # the length's top byte: ~8.5e18 bytes
+    path.write_bytes(bytes(raw))
+    with pytest.raises(CorruptFileError, match=r"has a damaged header \(its length field is "
+                                               r"unreadable; the file holds 100 bytes") as e:
+        read_checked(path)
+    assert str(struct.unpack_from("<Q", raw, length_at)[0]) not in str(e.value)
+    atomic_write_checked(path, b"0123456789" * 10)
+    path.write_bytes(path.read_bytes()[:-5])
+    with pytest.raises(CorruptFileError, match=r"is truncated \(95 bytes of data, its header "
+                                               r"says 100\)"):
+        read_checked(path)
+
+
 def test_old_format_checkpoint_and_pickle_are_refused(tmp_path):
     torch.save({"model": {}, "meta": {}}, tmp_path / "old.pt")  # the format before checksums
     with pytest.raises(CorruptFileError, match=r"old\.pt has no osil checksum header"):

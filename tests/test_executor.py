@@ -378,3 +378,53 @@ def test_a_failing_job_raises_its_error_under_ray(ray_local):
     with pytest.raises(Exception, match="job 3 asked to fail"):
         E.run_jobs(_pid_and_square, [{"x": 2}, {"x": 3, "fail": True}], 2, progress=False,
                    backend_name="ray")
+
+
+# A run keys its results, then one of the keyed modules is edited before its workers start:
+# the workers would run the edited code and store what it computes under the old code's key.
+_EDIT_AFTER_KEYING = """
+import os, sys, time
+sys.path.insert(0, {root!r})
+import osil
+from osil import executor, provenance
+assert osil.__file__.startswith({root!r}), osil.__file__
+provenance.code_version("stacking_data")  # the run computes its keys
+time.sleep(0.05)
+with open(os.path.join({root!r}, "osil", "stacking", "world", "layouts.py"), "a") as f:
+    f.write("\\nEDITED_AFTER_KEYING = 1\\n")
+from osil.stacking.data.dataset import task_name
+if {backend!r} == "ray":
+    executor.ray_init(workers=1)
+try:
+    out = executor.run_jobs(task_name, ["ab", "abc"], workers={workers}, progress=False,
+                            backend_name={backend!r})
+except provenance.SourceChangedError as e:
+    print("refused:", "osil.stacking.world.layouts" in str(e), "restart" in str(e.args[0]))
+else:
+    print("ran:", out)
+"""
+
+
+def _edit_after_keying(tmp_path, backend: str, workers: int) -> str:
+    import shutil
+
+    shutil.copytree(ROOT / "osil", tmp_path / "osil",
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    script = _EDIT_AFTER_KEYING.format(root=str(tmp_path), backend=backend, workers=workers)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                         timeout=300, cwd=tmp_path, env=env)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def test_a_worker_that_imported_a_module_edited_after_keying_refuses_its_job(tmp_path):
+    """The local pool's workers start after the edit: each checks the sources its parent keyed
+    with before running a job (osil.provenance.check_sources)."""
+    assert _edit_after_keying(tmp_path, "local", 2) == "refused: True True"
+
+
+@pytest.mark.slow
+def test_a_ray_worker_that_imported_a_module_edited_after_keying_refuses_its_job(tmp_path):
+    pytest.importorskip("ray")
+    assert _edit_after_keying(tmp_path, "ray", 1) == "refused: True True"

@@ -114,6 +114,20 @@ def test_invalid_tower_tuples_via_post_init():
         Layout.parse(12)  # type: ignore[arg-type]
 
 
+@pytest.mark.parametrize("text", ["a" * 10_000, "ab " + "cd" * 3000, "ab1" * 2000,
+                                  " ".join(["ab"] * 4000)])
+def test_a_huge_bad_layout_is_quoted_short(text):
+    """The message quotes at most 80 characters of the input, whatever its length, and still
+    says what is wrong and how to write a layout."""
+    with pytest.raises(LayoutError) as info:
+        Layout.parse(text)
+    msg = str(info.value)
+    assert len(msg) < 700 and "..." in msg and "e.g." in msg, msg
+    with pytest.raises(LayoutError) as info:
+        Layout(tuple(text.split()) + ("a b",))
+    assert len(str(info.value)) < 700
+
+
 def test_layout_error_is_value_error():
     assert issubclass(LayoutError, ValueError)
     assert (MIN_BLOCKS, MAX_BLOCKS) == (2, 10)

@@ -55,3 +55,43 @@ def test_notebooks_are_stripped_and_parameterised():
         assert (nb["nbformat"], nb["nbformat_minor"]) >= (4, 5) and all(ids), \
             f"{path.name}: cells without ids; run nbformat.validator.normalize on it"
         assert len(set(ids)) == len(ids), f"{path.name}: repeated cell ids"
+
+
+def _source(cell) -> str:
+    return cell["source"] if isinstance(cell["source"], str) else "".join(cell["source"])
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_every_notebook_refuses_a_parameter_it_does_not_know(path: Path):
+    """Each notebook arms the guard before its parameters and checks right after them (where
+    papermill's injected cell lands); the guard refuses a misspelled name, naming the real
+    ones, and lets the notebook's own parameters through."""
+    from osil.notebooks import ParameterGuard, notebook_parameters
+
+    cells = json.loads(path.read_text())["cells"]
+    at = next(i for i, c in enumerate(cells) if "parameters" in c["metadata"].get("tags", []))
+    assert f'guard = ParameterGuard(globals(), "{path.name}")' in _source(cells[at - 1])
+    after = next(c for c in cells[at + 1:] if c["cell_type"] == "code")
+    assert _source(after).startswith("guard.check(globals())")
+    known = notebook_parameters(path.name)
+    assert "scale" in known
+    namespace = {"load_config": object()}
+    guard = ParameterGuard(namespace, path.name)
+    namespace.update({"guard": guard, "_i3": "history", **dict.fromkeys(known)})
+    guard.check(namespace)  # its own parameters (and IPython's names) pass
+    namespace["scael"] = "ci"
+    with pytest.raises(ValueError, match=r"no parameter 'scael' \(did you mean 'scale'\?\)"):
+        guard.check(namespace)
+
+
+@pytest.mark.slow
+def test_a_misspelled_papermill_parameter_stops_the_run(tmp_path):
+    import papermill
+
+    path = next(p for p in NOTEBOOKS if p.name.startswith("03_"))
+    with pytest.raises(papermill.PapermillExecutionError,
+                       match="has no parameter 'eval_episode'"):
+        papermill.execute_notebook(str(path), str(tmp_path / path.name),
+                                   parameters={"scale": "ci", "eval_episode": 3},
+                                   cwd=str(path.parent), progress_bar=False,
+                                   kernel_name="python3")

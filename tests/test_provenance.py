@@ -31,8 +31,10 @@ import json, torch
 from osil.config import load_config
 from osil.particle import experiment as P
 from osil.stacking.data import dataset as D
+from osil.stacking.data import heldout, relabelled
 from osil.stacking.learning import evaluation as EV
 from osil.stacking.learning.runs import Run
+from osil.stacking.reports import relabelling
 
 dcfg, cfg = load_config("stacking_data", "ci"), load_config("stacking", "ci")
 pcfg = load_config("particle", "ci")
@@ -45,6 +47,9 @@ print(json.dumps({
     "rollouts": str(Run.of(cfg).rollouts_path("dagger", 1, net)),
     "evaluation": str(Run.of(cfg).evaluation_path("bc", spec, 2)),
     "demo evaluation": str(Run.of(cfg).evaluation_path("demo", EV.ScriptedSpec(0.1), 2)),
+    "relabelled demos": str(relabelled.relabelled_demos_path(cfg, "abcd", 2)),
+    "heldout first": str(heldout.heldout_first_path(dcfg, {"ab": 1})[0]),
+    "relabel evaluation": str(relabelling.relabelling_path(cfg, "dagger", spec, {}, 2)),
     "particle data": str(P.dataset_paths(pcfg, 2)["train"]),
     "particle checkpoint": str(P.checkpoint_path(pcfg, "plain_lstm", 2)),
 }))
@@ -124,6 +129,88 @@ def test_every_module_an_artefact_imports_is_in_its_code_version_or_declared_neu
         assert not unexplained, (kind, sorted(unexplained))
         # and nothing declared neutral is also listed (one place for each module)
         assert not {n for n in CODE[kind] if ":" not in n} & set(NEUTRAL[kind]), kind
+
+
+@pytest.mark.slow
+def test_an_edit_to_the_code_of_notebook_04s_own_results_moves_their_keys(tmp_path):
+    """Notebook 04 collects demonstrations of its own (the relabellings, the first held-out
+    slots) and evaluates the relabellings: editing the module that picks their seeds or runs
+    the evaluation gives that result a new key, so a stale file is never reused."""
+    cache = tmp_path / "cache"
+    base = _cache_paths(_copy_with(tmp_path, "base", "stacking/data/relabelled.py",
+                                   lambda s: s + "\n"), cache)
+    seeds = _cache_paths(_copy_with(
+        tmp_path, "seeds", "stacking/data/relabelled.py",
+        lambda s: s.replace('"relabel", str(lay), start', '"relabel again", str(lay), start')),
+        cache)
+    slots = _cache_paths(_copy_with(
+        tmp_path, "slots", "stacking/data/heldout.py",
+        lambda s: s.replace("def collect_heldout_first(dcfg, first: Mapping[str, int], "
+                            "progress: bool = True", "def collect_heldout_first(dcfg, first: "
+                            "Mapping[str, int], progress: bool = False")), cache)
+    episodes = _cache_paths(_copy_with(
+        tmp_path, "episodes", "stacking/reports/relabelling.py",
+        lambda s: s.replace('"relabel evaluation"', '"relabel evaluation again"')), cache)
+    assert seeds["relabelled demos"] != base["relabelled demos"]
+    assert slots["heldout first"] != base["heldout first"]
+    assert episodes["relabel evaluation"] != base["relabel evaluation"]
+    # and each edit moves only what its module computes
+    assert seeds["relabel evaluation"] == base["relabel evaluation"]
+    assert episodes["relabelled demos"] == base["relabelled demos"]
+    assert seeds["dataset"] == slots["dataset"] == episodes["dataset"] == base["dataset"]
+
+
+def test_every_module_is_in_a_key_or_says_why_it_is_not():
+    """A module in no cache key must say why it cannot change a cached result
+    (``provenance.UNKEYED``); none is both."""
+    from osil.provenance import UNKEYED, keyed_modules
+
+    modules = set(_osil_modules())
+    assert sorted(modules - keyed_modules() - set(UNKEYED)) == []
+    assert sorted(keyed_modules() & set(UNKEYED)) == []
+    assert sorted(set(UNKEYED) - modules) == []  # no stale entry
+    assert all(reason.strip() for reason in UNKEYED.values())
+
+
+# What writes a cached result: the cache writers and the trainer that checkpoints.
+_WRITERS = {"cached_pickle", "save_pickle", "save_checkpoint", "collect_sharded", "write_demos",
+            "Trainer", "DistributedTrainer", "atomic_write_checked"}
+
+
+def _writers(source: str) -> set[str]:
+    import ast
+
+    tree = ast.parse(source)
+    defined = {n.name for n in ast.walk(tree) if isinstance(n, (ast.FunctionDef, ast.ClassDef))}
+    called = {c.func.id if isinstance(c.func, ast.Name) else c.func.attr
+              for c in ast.walk(tree) if isinstance(c, ast.Call)
+              and isinstance(c.func, (ast.Name, ast.Attribute))}
+    return (called & _WRITERS) - defined
+
+
+# A module that writes files that are not cached results: the shipped
+# policies with their run key (checked on load), and the trainer's own checkpoints (osil.train
+# is keyed; it defines the writer).
+_WRITES_NO_CACHE = {"osil.stacking.learning.shipped"}
+
+
+def test_every_module_that_writes_a_cached_result_is_in_a_key():
+    from osil.provenance import keyed_modules
+
+    writers = {m for m, src in _osil_modules().items() if _writers(src)}
+    assert "osil.stacking.reports.relabelling" in writers  # the check sees what it is for
+    assert sorted(writers - keyed_modules() - _WRITES_NO_CACHE) == []
+
+
+def _osil_modules() -> dict[str, str]:
+    import osil
+
+    root = Path(osil.__file__).parent
+    out = {}
+    for p in sorted(root.rglob("*.py")):
+        parts = p.relative_to(root.parent).with_suffix("").parts
+        out[".".join(parts[:-1] if parts[-1] == "__init__" else parts)] = p.read_text()
+    return out
 
 
 def test_training_and_evaluation_refuse_data_that_is_not_the_configs():

@@ -569,8 +569,25 @@ def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, t
     raw = bytearray((folder / "dagger.pt").read_bytes())
     raw[-10] ^= 0xFF
     (folder / "dagger.pt").write_bytes(bytes(raw))
-    with pytest.raises(CorruptFileError):
+    # a shipped file is restored from git, not rebuilt
+    with pytest.raises(CorruptFileError, match=r"dagger\.pt .*git checkout -- policies/"):
         shipped.load_policy(cfg, "dagger")
+
+
+def test_the_shipped_loaders_check_their_names_first():
+    from osil.config import load_config
+    from osil.stacking.learning import shipped
+
+    cfg = load_config("stacking", "ci")
+    with pytest.raises(ValueError, match=r"unknown method 'dagr' \(did you mean 'dagger'\?\): "
+                                         r"choose one of bc, dagger, snapshot"):
+        shipped.load_policy(cfg, "dagr")
+    with pytest.raises(ValueError, match=r"unknown scale 'smal': choose one of ci, small, paper"):
+        shipped.load_policy(cfg, "dagger", scale="smal")
+    with pytest.raises(ValueError, match=r"unknown method 'dagr'"):
+        training.load_policy(cfg, "dagr")
+    with pytest.raises(ValueError, match=r"unknown scale"):
+        shipped.card("tiny")
 
 
 def test_tables_5_and_6_as_a_reader_sees_them():

@@ -2,7 +2,7 @@
 
 A collection is a list of *shards*: small, picklable job descriptions (say, one task and a range
 of seeds). The executor (:mod:`osil.executor`: a local process pool, or Ray) runs
-``worker(shard) -> {task: [Demo, ...]}``; each finished shard is
+``worker(shard) -> {task: [StoredDemo, ...]}``; each finished shard is
 written atomically to ``<out>.shards/shard_<i>.h5``. When all shards exist they are merged, in
 shard order, into ``<out>`` (atomically) and the shard folder is removed. A killed collection
 therefore resumes on rerun: finished shards are kept, unfinished ones are redone from their own

@@ -46,7 +46,6 @@ import contextlib
 import datetime as _dt
 import hashlib
 import json
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -55,7 +54,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from osil.io import CorruptFileError, temp_path_for
+from osil.io import CorruptFileError, atomic_write_bytes
 
 SCHEMA_VERSION = 2
 CHECKSUM_ATTR = "checksum"
@@ -202,48 +201,50 @@ def write_demos(
     task_attrs: Mapping[str, Mapping[str, Any]] | None = None,
     compression: str | None = None,
 ) -> Path:
-    """Write ``{task: [Demo, ...]}`` to ``path`` atomically; returns the path."""
+    """Write ``{task: [StoredDemo, ...]}`` to ``path`` atomically; returns the path."""
     from osil import __version__
 
     path = Path(path)
-    tmp = temp_path_for(path)
-    try:
-        with h5py.File(tmp, "w", libver=LIBVER) as f:
-            _write_attrs(
-                f,
-                {
-                    "schema_version": SCHEMA_VERSION,
-                    "family": family,
-                    "env_kwargs": dict(env_kwargs),
-                    "config": json.loads(json.dumps(dict(config or {}), default=str)),
-                    "config_hash": config_hash,
-                    "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-                    "osil_version": __version__,
-                },
-            )
-            data = f.create_group("data")
-            for task, task_demos in demos.items():
-                group = data.create_group(task)
-                _write_attrs(group, (task_attrs or {}).get(task, {}))
-                k = -1
-                for k, demo in enumerate(task_demos):
-                    g = group.create_group(f"demo_{k}")
-                    _write_attrs(g, {"num_steps": demo.num_steps, **demo.attrs})
-                    obs = g.create_group("obs")
-                    _seal(obs, {key: _write_array(obs, key, value, compression)
-                                for key, value in demo.obs.items()})
-                    members = {"obs": "group",
-                               "actions": _write_array(g, "actions", demo.actions, compression)}
-                    for key, value in demo.extras.items():
-                        members[key] = _write_array(g, key, value, compression)
-                    _seal(g, members)
-                _seal(group, {f"demo_{i}": "group" for i in range(k + 1)})
-            _seal(data, {task: "group" for task in data})
-            _seal(f, {"data": "group"})
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    # The file is built in memory (HDF5's core driver, nothing on disk) and its image written
+    # by atomic_write_bytes: a device that fills up then fails one plain write, which leaves no
+    # file and raises DiskFullError, instead of failing inside HDF5, whose flushes then fail
+    # again on every handle and crash the interpreter at exit. Memory: the file's size, once.
+    with h5py.File(f"{path.name}.image", "w", libver=LIBVER, driver="core",
+                   backing_store=False) as f:
+        _write_attrs(
+            f,
+            {
+                "schema_version": SCHEMA_VERSION,
+                "family": family,
+                "env_kwargs": dict(env_kwargs),
+                "config": json.loads(json.dumps(dict(config or {}), default=str)),
+                "config_hash": config_hash,
+                "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+                "osil_version": __version__,
+            },
+        )
+        data = f.create_group("data")
+        for task, task_demos in demos.items():
+            group = data.create_group(task)
+            _write_attrs(group, (task_attrs or {}).get(task, {}))
+            k = -1
+            for k, demo in enumerate(task_demos):
+                g = group.create_group(f"demo_{k}")
+                _write_attrs(g, {"num_steps": demo.num_steps, **demo.attrs})
+                obs = g.create_group("obs")
+                _seal(obs, {key: _write_array(obs, key, value, compression)
+                            for key, value in demo.obs.items()})
+                members = {"obs": "group",
+                           "actions": _write_array(g, "actions", demo.actions, compression)}
+                for key, value in demo.extras.items():
+                    members[key] = _write_array(g, key, value, compression)
+                _seal(g, members)
+            _seal(group, {f"demo_{i}": "group" for i in range(k + 1)})
+        _seal(data, {task: "group" for task in data})
+        _seal(f, {"data": "group"})
+        f.flush()
+        image = f.id.get_file_image()
+    atomic_write_bytes(path, image)
     return path
 
 

@@ -7,7 +7,8 @@ into tensors (padding and masking as it needs).
 
 Interface between the data side and the method side:
 
-* ``batch.cond``: list of ``B`` :class:`~osil.data.hdf5.Demo` (the conditioning demonstrations);
+* ``batch.cond``: list of ``B`` :class:`~osil.data.hdf5.StoredDemo` (the conditioning
+  demonstrations);
 * ``batch.obs[key]``: ``(B * K, ...)`` observations, ``batch.actions``: ``(B * K, A)``;
 * ``batch.demo_index``: ``(B * K,)`` which conditioning demonstration each pair belongs to;
 * ``batch.extras[key]``: ``(B * K, ...)`` per-step extras of the pairs (e.g. discretised actions).
@@ -37,7 +38,7 @@ class PairedSampler:
     """Samples (demonstration of task t, observation-action pairs of another demo of t).
 
     Args:
-        demos: ``{task: [Demo, ...]}``, at least two demonstrations per task.
+        demos: ``{task: [StoredDemo, ...]}``, at least two demonstrations per task.
         batch_tasks: conditioning demonstrations per batch (tasks drawn with replacement).
         pairs_per_demo: observation-action pairs per conditioning demonstration.
         rng: the generator every random choice is drawn from (or pass one to each

@@ -25,3 +25,15 @@ PRETTY = {"demo": "Demo", "bc": "BC", "dagger": "DAGGER", "snapshot": "Snapshot"
           "dagger_discrete": "DAGGER (CE head)", "bc_continuous": "BC (l2 head)",
           "dagger_continuous": "DAGGER (l2 head)",
           "snapshot_bc": "Snapshot (BC)", "final_state_bc": "Final state (BC)"}
+
+
+def check_method(method: object) -> str:
+    """``method`` if it names a method, else ``ValueError`` listing the methods (and the
+    nearest one, for a misspelling)."""
+    if isinstance(method, str) and method in METHODS:
+        return method
+    import difflib
+
+    near = difflib.get_close_matches(str(method), list(METHODS), n=1)
+    hint = f" (did you mean {near[0]!r}?)" if near else ""
+    raise ValueError(f"unknown method {method!r}{hint}: choose one of {', '.join(METHODS)}")

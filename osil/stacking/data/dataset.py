@@ -107,7 +107,8 @@ def layouts_for(cfg: StackingDataConfig) -> dict[str, list[Layout]]:
 # ------------------------------------------------------------------------------ collection
 
 def episode_to_demo(ep: dict, bins: Sequence[int], attrs: dict, clean=None) -> StoredDemo:
-    """A :func:`osil.stacking.world.demonstrator.run_episode` result as a :class:`Demo`."""
+    """A :func:`osil.stacking.world.demonstrator.run_episode` result as a
+    :class:`~osil.data.hdf5.StoredDemo`."""
     from osil.stacking.world.actions import discretise
 
     start = ep["observations"]["block_rel"].shape[0] - ep["actions"].shape[0] - 1
@@ -228,7 +229,7 @@ def get_dataset(cfg: StackingDataConfig, split: str, progress: bool = True) -> P
 
 def load_dataset(cfg: StackingDataConfig, split: str, progress: bool = True,
                  obs_keys: Sequence[str] | None = None, extras: Sequence[str] | None = None):
-    """``{task: [Demo]}`` of the ``split`` file (collected first if needed); ``obs_keys`` /
+    """``{task: [StoredDemo]}`` of the ``split`` file (collected first if needed); ``obs_keys`` /
     ``extras``: only these (None: all; :data:`DEMO_OBS_KEYS` / :data:`DEMO_EXTRAS`
     are what the policies read)."""
     return DemoFile(get_dataset(cfg, split, progress), family=FAMILY).load_all(obs_keys, extras)

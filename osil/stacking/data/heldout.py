@@ -5,10 +5,12 @@ shipped policies collects only what notebook 04 reads)."""
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 from osil.config import config_hash, load_config
 from osil.data.hdf5 import StoredDemo
 from osil.io import cache_dir
+from osil.provenance import code_version
 from osil.stacking.config import StackingConfig
 from osil.stacking.data import splits
 from osil.stacking.data.dataset import (
@@ -59,9 +61,13 @@ def _heldout_counts(dcfg) -> dict[str, int]:
     return out
 
 
-def _first_path(dcfg, first: Mapping[str, int]):
+def heldout_first_path(dcfg, first: Mapping[str, int]) -> tuple[Path, str]:
+    """Where :func:`collect_heldout_first` keeps the first ``first[task]`` held-out slots, and
+    the hash of its key: the data's key, the slots and this module's code (which shards it
+    collects, and how)."""
     data = data_key(dcfg)
-    key = {"data": data, "heldout_first": {t: int(n) for t, n in sorted(first.items())}}
+    key = {"data": data, "heldout_first": {t: int(n) for t, n in sorted(first.items())},
+           "code": code_version("stacking_studies_data")}
     return (cache_dir() / FAMILY / config_hash(data) / "heldout_first"
             / f"{config_hash(key)}.h5"), config_hash(key)
 
@@ -92,7 +98,7 @@ def collect_heldout_first(dcfg, first: Mapping[str, int], progress: bool = True
             shards.append({**shard, "count": min(want, shard["count"])})
     # longest layouts first, so that no long shard starts last (a task's shards keep their order)
     shards.sort(key=lambda sh: -Layout.parse(sh["layout"]).num_stages)
-    path, key = _first_path(dcfg, first)
+    path, key = heldout_first_path(dcfg, first)
     lays = {task_name(sh["layout"]): Layout.parse(sh["layout"]) for sh in shards}
     collect_sharded(
         path, shards, collect_shard, family=FAMILY, env_kwargs={"options": {}},

@@ -7,6 +7,7 @@ from __future__ import annotations
 from osil.config import config_hash, load_config, seed_for
 from osil.data.hdf5 import StoredDemo
 from osil.io import cache_dir
+from osil.provenance import code_version
 from osil.stacking.config import StackingConfig
 from osil.stacking.data import splits
 from osil.stacking.data.dataset import (
@@ -37,8 +38,10 @@ def relabelling_split(cfg: StackingConfig, layout: str = RELABEL_LAYOUT) -> dict
 
 
 def _relabel_key(dcfg, layout: str, demos_per_task: int) -> dict:
+    # the data's key, what is collected, and this module's code (its shards' seeds)
     return {"data": data_key(dcfg), "relabellings_of": str(Layout.parse(layout)),
-            "demos_per_task": int(demos_per_task)}
+            "demos_per_task": int(demos_per_task),
+            "code": code_version("stacking_studies_data")}
 
 
 def _relabel_path(dcfg, layout: str, demos_per_task: int):
@@ -56,7 +59,7 @@ def relabelled_demos(cfg: StackingConfig, layout: str = RELABEL_LAYOUT,
                      ) -> dict[str, list[StoredDemo]]:
     """``demos_per_task`` new demonstrations of every relabelling of ``layout``, collected
     (resumably, in a process pool) with the data config's demonstrator and noise, from seeds of
-    their own; ``{task: [Demo]}`` with what the policy reads (``policy_view``)."""
+    their own; ``{task: [StoredDemo]}`` with what the policy reads (``policy_view``)."""
     from osil.config import config_dict
     from osil.data.collect import collect_sharded
     from osil.data.hdf5 import DemoFile

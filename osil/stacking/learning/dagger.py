@@ -6,8 +6,8 @@ DAgger's mixture policy, Ross et al. 2011), each episode conditioned on a
 training demonstration of its task; label every visited state with the scripted demonstrator's
 noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: continuous labels where the
 collection demonstrator's jump, see its comment; computed from the observation alone);
-store each rollout as a :class:`osil.data.hdf5.Demo` of that task (``actions`` = what the policy
-did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the
+store each rollout as a :class:`~osil.data.hdf5.StoredDemo` of that task (``actions`` = what
+the policy did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the
 earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
 conditioning on expert demonstrations (:class:`.policy.PairSampler` ``extra``).
 
@@ -49,8 +49,8 @@ def distinct_steps(observations: Mapping[str, np.ndarray], num_steps: int,
 
 
 def rollout_to_demo(row: dict, bins: Sequence[int]) -> StoredDemo:
-    """A recorded episode row (``run_lockstep(record=True)``) as a labelled Demo of its distinct
-    states (:func:`distinct_steps`; ``obs`` keeps its final frame after them)."""
+    """A recorded episode row (``run_lockstep(record=True)``) as a labelled StoredDemo of its
+    distinct states (:func:`distinct_steps`; ``obs`` keeps its final frame after them)."""
     tr = row["trajectory"]
     T = len(tr["actions"])
     keep = distinct_steps(tr["observations"], T)

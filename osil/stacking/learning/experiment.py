@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from osil import provenance
 from osil.config import seed_for
 from osil.executor import spawn_context
 from osil.io import cached_pickle
@@ -208,15 +209,17 @@ def training_groups(cfg: StackingConfig | Run, methods: Sequence[str], n: int
 
 
 def _train_group(cfg: StackingConfig, methods: Sequence[str], log_path: str,
-                 not_evaluated: Sequence[str] = ()) -> None:
+                 not_evaluated: Sequence[str] = (), sources: dict | None = None) -> None:
     """Process body of ``run(train_workers > 1)``: train ``methods`` and evaluate their final
     policies except ``not_evaluated`` (the parent evaluates those, and every earlier DAgger
     round, meanwhile: :func:`_parent_jobs`). Results land in the cache, where the parent finds
-    them."""
+    them. ``sources``: the parent's keyed sources; a process that imported other code refuses
+    to train (its files would not be the ones the parent waits for)."""
     import sys
 
     with open(log_path, "a", buffering=1) as log:
         sys.stdout = sys.stderr = log
+        provenance.check_sources(sources or {})
         run = Run.of(cfg)
         data = load_data(run, progress=False)
         for m in methods:
@@ -299,7 +302,8 @@ def run(cfg: StackingConfig | Run, methods: Sequence[str] | None = None, callbac
         for i, g in enumerate(groups):
             log = the_run.folder() / f"train_{i}.log"
             # the process builds its own Run (its key describes the code it imports)
-            p = ctx.Process(target=_train_group, args=(sub.cfg, g, str(log), parent_evaluates),
+            p = ctx.Process(target=_train_group, args=(sub.cfg, g, str(log), parent_evaluates,
+                                                       provenance.keyed_sources()),
                             daemon=False)
             p.start()
             procs.append((p, g, log))

@@ -1,6 +1,6 @@
 """From stored block-stacking demonstrations to the network and back to actions.
 
-* :func:`collate_demos` / :func:`collate_obs`: :class:`osil.data.hdf5.Demo` (``obs/block_rel``
+* :func:`collate_demos` / :func:`collate_obs`: :class:`osil.data.hdf5.StoredDemo` (``obs/block_rel``
   ``(T+1, N, 3)``, ``obs/gripper_state`` ``(T+1, 2)``) -> the network's padded
   :class:`~.network.DemoBatch` / :class:`~.network.Observation`. The block
   axis stays in label order in both (slot i = block i of the layout), so the current state and

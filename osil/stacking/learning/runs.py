@@ -24,22 +24,19 @@ carry a digest checked on load (``osil.io``).
 from __future__ import annotations
 
 import dataclasses
-import functools
-import os
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-import osil
 from osil import distributed
 from osil.config import config_dict, config_hash, load_config
 from osil.io import cache_dir
-from osil.provenance import SourceChangedError, code_version, source_fingerprint, state_digest
+from osil.provenance import code_version, fingerprint, state_digest
 from osil.stacking.config import StackingConfig, StackingDataConfig
 from osil.stacking.data import dataset, splits
 from osil.stacking.learning.evaluation import NetSpec
 from osil.stacking.learning.network import StackingNetConfig
-from osil.stacking.methods import METHODS
+from osil.stacking.methods import METHODS, check_method
 from osil.stacking.world import demonstrator
 
 FAMILY = "stacking"
@@ -62,17 +59,12 @@ def training_device() -> str:
     return "cuda" if torch.cuda.is_available() else "cpu"
 
 
-@functools.lru_cache(maxsize=None)
 def distributed_code() -> str:
     """Fingerprint of :mod:`osil.distributed`'s source. It enters the key of the runs that use
     it (world size > 1), not ``provenance.CODE``, where editing it would move the keys of
-    one-process runs, which never train with it. Refused once the file changed after this
-    process imported osil, as ``osil.provenance`` refuses the modules it keys."""
-    path = distributed.__file__
-    if os.path.getmtime(path) > osil.IMPORTED_AT:
-        raise SourceChangedError(f"{path} changed after this process imported osil: restart "
-                                 "the process so that the cache keys describe the code that runs")
-    return source_fingerprint(Path(path).read_text())[:16]
+    one-process runs, which never train with it (refused once the file changed after this
+    process imported osil, as every keyed source is)."""
+    return fingerprint("osil.distributed")[:16]
 
 
 def _keyed_fields(cfg: StackingConfig) -> dict:
@@ -145,8 +137,7 @@ class Run:
 
     def net_config(self, method: str) -> StackingNetConfig:
         """The network of ``method`` under this run's config."""
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}: choose one of {list(METHODS)}")
+        check_method(method)
         cfg = self.cfg
         return StackingNetConfig(
             D=cfg.D, heads=cfg.heads, nbr_heads=cfg.heads, hidden=tuple(cfg.hidden),
@@ -160,7 +151,7 @@ class Run:
 
     def rounds_of(self, method: str) -> int:
         """DAgger rounds of ``method`` (0 for a BC method)."""
-        return self.cfg.dagger_rounds if METHODS[method]["dagger"] else 0
+        return self.cfg.dagger_rounds if METHODS[check_method(method)]["dagger"] else 0
 
     def model_meta(self, method: str, round_: int) -> dict:
         """What a checkpoint of ``method``'s round ``round_`` must say it holds."""

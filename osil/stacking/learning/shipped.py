@@ -29,8 +29,9 @@ from pathlib import Path
 import pandas as pd
 import torch
 
-from osil.config import config_dict
+from osil.config import SCALES, config_dict
 from osil.io import (
+    CorruptFileError,
     atomic_write_bytes,
     atomic_write_checked,
     atomic_write_text,
@@ -42,6 +43,7 @@ from osil.stacking.data import splits
 from osil.stacking.learning import experiment, training
 from osil.stacking.learning.network import StackingPolicyNet
 from osil.stacking.learning.runs import Run
+from osil.stacking.methods import check_method
 from osil.train import load_checkpoint
 
 # Evaluation columns kept in the shipped file (everything a table or figure reads, and the time
@@ -51,8 +53,24 @@ EVAL_COLUMNS = ("method", "task", "layout", "split", "stages", "blocks", "episod
                 "stages_completed")
 
 
+# A shipped file is committed, not rebuilt: a damaged one comes back from git.
+_RESTORE = "restore the shipped files with `git checkout -- policies/` (they are not rebuilt)"
+
+
 def shipped_dir(scale: str) -> Path:
+    """``policies/stacking/<scale>/``; ``ValueError`` for a scale that is not one of
+    ``osil.config.SCALES``."""
+    if scale not in SCALES:
+        raise ValueError(f"unknown scale {scale!r}: choose one of {', '.join(SCALES)}")
     return repo_root() / "policies" / "stacking" / scale
+
+
+def _read_shipped(path: Path) -> bytes:
+    """The bytes of a shipped checked file; a damaged one is refused with how to restore it."""
+    try:
+        return read_checked(path)
+    except CorruptFileError as exc:
+        raise CorruptFileError(path, exc.reason, _RESTORE) from None
 
 
 def _differences(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
@@ -68,8 +86,14 @@ def _differences(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
 
 
 def card(scale: str) -> dict | None:
+    """The card of the policies shipped for ``scale`` (None if none are)."""
     path = shipped_dir(scale) / "card.json"
-    return json.loads(path.read_text()) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise CorruptFileError(path, f"is not a readable card ({exc})", _RESTORE) from None
 
 
 def why_not_shipped(cfg: StackingConfig | Run, scale: str) -> str | None:
@@ -94,6 +118,9 @@ def load_policy(cfg: StackingConfig | Run, method: str, scale: str | None = None
     """``method``'s final policy for ``cfg``: the cache's checkpoint if it is complete, else
     the shipped one for ``scale`` (default ``cfg.data_scale``) if it was trained by ``cfg``'s
     run; None (and, with ``verbose``, why) when neither exists, so the caller trains."""
+    check_method(method)
+    if scale is not None:
+        shipped_dir(scale)  # checks the name
     run = Run.of(cfg)
     cfg = run.cfg
     r = run.rounds_of(method)
@@ -108,7 +135,8 @@ def load_policy(cfg: StackingConfig | Run, method: str, scale: str | None = None
         if verbose:
             print(f"{method}: not in the cache, and {why}")
         return None
-    payload = torch.load(io.BytesIO(read_checked(path)), map_location="cpu", weights_only=False)
+    payload = torch.load(io.BytesIO(_read_shipped(path)), map_location="cpu",
+                         weights_only=False)
     meta = run.model_meta(method, r)
     if payload.get("meta") != meta:
         raise ValueError(f"{path} holds a policy for {payload.get('meta')}, not {meta}: the "
@@ -128,7 +156,13 @@ def load_evaluations(cfg: StackingConfig | Run, scale: str | None = None) -> pd.
     if why_not_shipped(run, scale) is not None:
         return None
     path = shipped_dir(scale) / "evaluations.csv.gz"
-    return pd.read_csv(path) if path.exists() else None
+    if not path.exists():
+        return None
+    try:
+        return pd.read_csv(path)
+    except (OSError, EOFError, ValueError, pd.errors.ParserError) as exc:
+        raise CorruptFileError(path, f"cannot be read ({type(exc).__name__}: {exc})",
+                               _RESTORE) from None
 
 
 def main_evaluations(cfg: StackingConfig | Run, data: splits.StackingData,

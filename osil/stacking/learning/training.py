@@ -170,7 +170,7 @@ def load_policy(cfg: StackingConfig | Run, method: str, path: str | Path | None 
     ``round_``); CheckpointError when the file belongs to another architecture, variant or
     round."""
     run = Run.of(cfg)
-    r = run.rounds_of(method) if round_ is None else round_
+    r = run.rounds_of(method) if round_ is None else round_  # rounds_of checks the name
     path = Path(path) if path is not None else run.checkpoint_path(method, r)
     payload = load_checkpoint(path, run.model_meta(method, r))
     net = StackingPolicyNet(run.net_config(method))

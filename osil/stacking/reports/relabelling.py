@@ -5,6 +5,7 @@ conditioned on a demonstration of that relabelling (:mod:`osil.stacking.data.rel
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -13,10 +14,26 @@ from osil.config import config_hash, seed_for
 from osil.data.hdf5 import StoredDemo
 from osil.io import cached_pickle
 from osil.plotting import rate_fraction_cell
-from osil.provenance import state_digest
+from osil.provenance import code_version, state_digest
 from osil.stacking.config import StackingConfig
 from osil.stacking.learning import evaluation, experiment, network, training
 from osil.stacking.learning.runs import Run
+
+
+def relabelling_path(cfg: StackingConfig | Run, method: str, spec: evaluation.NetSpec,
+                     demos: Mapping[str, Sequence[StoredDemo]], episodes_per_task: int) -> Path:
+    """Where :func:`evaluate_relabellings` keeps its episodes, in the run's folder: keyed by the
+    weights, the ensemble, the demonstrations, the episodes and the code of this evaluation
+    (``provenance.CODE["stacking_studies"]``: the run's learning code and this module)."""
+    run = Run.of(cfg)
+    key = {"method": method, "weights": state_digest(spec.state), "copies": spec.copies,
+           "ensemble_seed": spec.seed, "net": repr(spec.config), "seed": run.cfg.seed,
+           "episodes": int(episodes_per_task),
+           "demos": {t: [d.attrs.get("seed") for d in ds] for t, ds in sorted(demos.items())},
+           "demo_steps": {t: [int(d.actions.shape[0]) for d in ds]
+                          for t, ds in sorted(demos.items())},
+           "code": code_version("stacking_studies")}
+    return run.folder() / f"relabel_{method}_{config_hash(key)}.pkl"
 
 
 def evaluate_relabellings(cfg: StackingConfig | Run, demos: Mapping[str, Sequence[StoredDemo]],
@@ -31,13 +48,7 @@ def evaluate_relabellings(cfg: StackingConfig | Run, demos: Mapping[str, Sequenc
     cfg = run.cfg
     net = net if net is not None else training.load_policy(run, method)
     spec = experiment.policy_spec(run, method, net)
-    key = {"method": method, "weights": state_digest(spec.state), "copies": spec.copies,
-           "ensemble_seed": spec.seed, "net": repr(spec.config), "seed": cfg.seed,
-           "episodes": int(episodes_per_task),
-           "demos": {t: [d.attrs.get("seed") for d in ds] for t, ds in sorted(demos.items())},
-           "demo_steps": {t: [int(d.actions.shape[0]) for d in ds]
-                          for t, ds in sorted(demos.items())}}
-    path = run.folder() / f"relabel_{method}_{config_hash(key)}.pkl"
+    path = relabelling_path(run, method, spec, demos, episodes_per_task)
     split_of = {t: "relabelled" for t in demos}
     return cached_pickle(path, lambda parts: evaluation.evaluate(
         spec, demos, int(episodes_per_task), seed_for(cfg.seed, "relabel evaluation"),

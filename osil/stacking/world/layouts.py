@@ -68,6 +68,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from osil.validate import short_repr as _short
+
 MAX_BLOCKS = 10  # the paper's tasks use between 2 and 10 blocks (section 5)
 MIN_BLOCKS = 2  # a stacking needs at least two blocks
 LETTERS = string.ascii_lowercase[:MAX_BLOCKS]  # "abcdefghij": block i <-> LETTERS[i]
@@ -189,16 +191,17 @@ class Layout:
                 f"{type(towers).__name__} -- {_FIX_HINT}"
             )
         if not all(isinstance(t, str) for t in towers):
-            raise LayoutError(f"every tower must be a string, got {towers!r} -- {_FIX_HINT}")
+            raise LayoutError(f"every tower must be a string, got {_short(towers)} -- "
+                              f"{_FIX_HINT}")
         if any(any(c.isspace() for c in t) for t in towers):
             raise LayoutError(
-                f"a tower contains whitespace in {towers!r} -- pass one word per tower, or "
+                f"a tower contains whitespace in {_short(towers)} -- pass one word per tower, or "
                 "use Layout.parse on the whole string"
             )
         problems = _problems(towers)
         if problems:
-            shown = " ".join(towers)
-            raise LayoutError(f"invalid layout {shown!r}: " + "; ".join(problems) + ". "
+            shown = _short(" ".join(towers))
+            raise LayoutError(f"invalid layout {shown}: " + "; ".join(problems) + ". "
                               + _FIX_HINT)
         object.__setattr__(self, "towers", towers)
 
@@ -209,7 +212,7 @@ class Layout:
             raise LayoutError(f"expected a layout string, got {type(s).__name__} -- {_FIX_HINT}")
         if not s.strip():
             raise LayoutError(
-                f"invalid layout {s!r}: the layout is empty -- give at least one tower of "
+                f"invalid layout {_short(s)}: the layout is empty -- give at least one tower of "
                 f"two or more blocks. {_FIX_HINT}"
             )
         return cls(tuple(s.split()))
