@@ -272,7 +272,8 @@ def test_the_shards_together_are_the_batch_and_its_loss(ci_cache, monkeypatch):
     monkeypatch.setenv("OSIL_CACHE_DIR", str(ci_cache))
     cfg = _cfg()
     data = experiment.load_data(cfg, progress=False)
-    net = build_net(Run.of(cfg).net_config("bc"), data.train, 0, cfg.batch_tasks, cfg.pairs_per_demo)
+    net = build_net(Run.of(cfg).net_config("bc"), data.train, 0, cfg.batch_tasks,
+                    cfg.pairs_per_demo)
     batch = make_batch_fn(PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo))(
         np.random.default_rng(5))
     net.zero_grad()
@@ -381,8 +382,8 @@ def test_the_launcher_trains_under_torchrun(ci_cache, tmp_path):
            "OSIL_DIST_TIMEOUT_S": "300"}
     env.pop("WORLD_SIZE", None)
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
-           "--master-port", str(_free_port()), "-m", "osil.stacking.learning.train", "--scale", "ci",
-           "--method", "bc", "--no-progress", "--set", "bc_iterations=4",
+           "--master-port", str(_free_port()), "-m", "osil.stacking.learning.train",
+           "--scale", "ci", "--method", "bc", "--no-progress", "--set", "bc_iterations=4",
            "--set", "iterations_per_epoch=2", "--set", "stagewise_every_epochs=0"]
     mtimes = []
     for _ in range(2):

@@ -68,7 +68,8 @@ def test_an_evaluation_killed_midway_resumes_to_the_same_numbers(tmp_path, monke
     assert not list(run.glob("*.parts")) and not list(run.glob(".*.tmp"))
 
     data = experiment.load_data(cfg, progress=False)
-    cached = experiment.evaluate_scripted(cfg, data, progress=False)  # read back from the rerun's file
+    # read back from the rerun's file
+    cached = experiment.evaluate_scripted(cfg, data, progress=False)
     fresh = EV.evaluate(EV.ScriptedSpec(data.data_config.noise_std), data.heldout, 6,
                         seed_for(cfg.seed, "evaluation"), data.split_of, batch_envs=5,
                         steps_per_stage=cfg.eval_steps_per_stage)

@@ -95,3 +95,15 @@ def test_a_misspelled_papermill_parameter_stops_the_run(tmp_path):
                                    parameters={"scale": "ci", "eval_episode": 3},
                                    cwd=str(path.parent), progress_bar=False,
                                    kernel_name="python3")
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_every_notebook_is_stored_as_nbformat_writes_it(path: Path):
+    """The layout JupyterLab saves (nbformat's writer): opening and saving a notebook leaves
+    git's working tree clean."""
+    import nbformat
+
+    text = path.read_text()
+    written = nbformat.writes(nbformat.reads(text, as_version=4))
+    assert text in (written, written + "\n"), \
+        f"{path.name}: store it as nbformat writes it (nbformat.write(nbformat.read(p, 4), p))"

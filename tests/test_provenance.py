@@ -258,12 +258,13 @@ def test_weights_with_the_same_sum_have_different_digests_and_evaluations():
     assert state_digest(a) != state_digest(b)
     assert state_digest(a) == state_digest({"w": w.clone()})
     spec_a, spec_b = EV.NetSpec(None, a, 2, 0), EV.NetSpec(None, b, 2, 0)
-    assert Run.of(cfg).evaluation_path("bc", spec_a, 2) != Run.of(cfg).evaluation_path("bc", spec_b, 2)
-    assert Run.of(cfg).evaluation_path("bc", spec_a, 2) != Run.of(cfg).evaluation_path("bc", spec_a, 3)
+    run = Run.of(cfg)
+    assert run.evaluation_path("bc", spec_a, 2) != run.evaluation_path("bc", spec_b, 2)
+    assert run.evaluation_path("bc", spec_a, 2) != run.evaluation_path("bc", spec_a, 3)
     other_seed = EV.NetSpec(None, a, 2, 1)
-    assert Run.of(cfg).evaluation_path("bc", spec_a, 2) != Run.of(cfg).evaluation_path("bc", other_seed, 2)
+    assert run.evaluation_path("bc", spec_a, 2) != run.evaluation_path("bc", other_seed, 2)
     nets = [torch.nn.Linear(2, 2) for _ in range(2)]
-    assert Run.of(cfg).rollouts_path("dagger", 1, nets[0]) != Run.of(cfg).rollouts_path("dagger", 1, nets[1])
+    assert run.rollouts_path("dagger", 1, nets[0]) != run.rollouts_path("dagger", 1, nets[1])
 
 
 def test_speed_settings_are_in_no_key_and_training_threads_are():

@@ -233,7 +233,8 @@ def test_padding_blocks_and_steps_leaves_outputs_unchanged(padding, separate):
     torch.testing.assert_close(maps_big["final"][..., :N], maps["final"], atol=1e-6, rtol=0)
     assert bool((maps_big["final"][..., N:] == 0).all())
     # the unpadded demo 1 alone gives the same as its row in the mixed batch
-    one = DemoBatch(demo.blocks[1:2, :, :2], demo.robot[1:2], demo.mask[1:2], demo.block_mask[1:2, :2])
+    one = DemoBatch(demo.blocks[1:2, :, :2], demo.robot[1:2], demo.mask[1:2],
+                    demo.block_mask[1:2, :2])
     one = select_frames(one, torch.arange(int(one.mask.sum()))[None])  # cut its padding
     i = DEMO_INDEX == 1
     obs1 = Observation(obs.blocks[i, :2], obs.robot[i])

@@ -454,9 +454,10 @@ def test_training_in_two_processes_gives_the_same_numbers(tmp_path, monkeypatch)
 
 
 def _check_workload(cfg, res):
-    """``workload.workload`` counts what ``experiment.run`` did: episodes per evaluation (their steps within
-    the bound), iterations, rollouts (their steps within the bound) and stage-wise episodes per
-    training run, which methods get earlier-round evaluations and how many episodes."""
+    """``workload.workload`` counts what ``experiment.run`` did: episodes per evaluation (their
+    steps within the bound), iterations, rollouts (their steps within the bound) and stage-wise
+    episodes per training run, which methods get earlier-round evaluations and how many
+    episodes."""
     w = workload.workload(cfg).set_index(["phase", "item", "unit"])
     ev = res.evaluations
     # every episode ran under the config's time limit (evaluations and DAgger rollouts)
@@ -625,7 +626,8 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
     from osil.config import load_config
 
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path / "cache"))
-    assert experiment.bc_partner("dagger") == "bc" and experiment.bc_partner("dagger_discrete") == "bc_discrete"
+    assert experiment.bc_partner("dagger") == "bc"
+    assert experiment.bc_partner("dagger_discrete") == "bc_discrete"
     assert experiment.bc_partner("dagger_continuous") == "bc_continuous"
     assert experiment.bc_partner("snapshot") == "snapshot_bc"
     cfg = dataclasses.replace(load_config("stacking", "ci"), eval_workers=1, train_workers=1,
@@ -648,12 +650,14 @@ def test_success_by_round_takes_round_0_from_the_bc_partner_and_evaluates_the_ro
         r[r["round"] == 2][cols].reset_index(drop=True),
         ev[ev["method"] == "final_state"][cols].reset_index(drop=True))
     # round 1 evaluated afresh (not read back from the cache that by_round filled)
-    one = training.load_policy(cfg, "final_state", Run.of(cfg).checkpoint_path("final_state", 1), round_=1)
+    run = Run.of(cfg)
+    one = training.load_policy(cfg, "final_state", run.checkpoint_path("final_state", 1), round_=1)
     data = experiment.load_data(cfg, progress=False)
-    spec = EV.NetSpec.from_net(one, cfg.ensemble, config.seed_for(cfg.seed, "final_state", "ensemble"))
-    assert Run.of(cfg).evaluation_path("final_state", spec, 1).exists()  # of round 1's own weights
-    again = EV.evaluate(spec, data.heldout, 1, config.seed_for(cfg.seed, "evaluation"), data.split_of,
-                        batch_envs=3, steps_per_stage=cfg.eval_steps_per_stage)
+    spec = EV.NetSpec.from_net(one, cfg.ensemble,
+                               config.seed_for(cfg.seed, "final_state", "ensemble"))
+    assert run.evaluation_path("final_state", spec, 1).exists()  # of round 1's own weights
+    again = EV.evaluate(spec, data.heldout, 1, config.seed_for(cfg.seed, "evaluation"),
+                        data.split_of, batch_envs=3, steps_per_stage=cfg.eval_steps_per_stage)
     pd.testing.assert_frame_equal(r[r["round"] == 1][cols].reset_index(drop=True),
                                   again[cols].reset_index(drop=True))
     # the rounds between get round_eval_episodes_per_task episodes per task, the last round
@@ -691,7 +695,8 @@ def test_head_comparison_labels_each_policy_by_its_head_and_keeps_one_policy_onc
     assert (t["episodes"] == 6).all()
     # with the l2 default, bc is the l2 policy and bc_continuous the same one again
     l2 = dataclasses.replace(cfg, action_head="continuous")
-    t2 = tables.head_comparison(l2, evals[evals["method"].isin(["bc", "bc_continuous"])]).reset_index()
+    t2 = tables.head_comparison(
+        l2, evals[evals["method"].isin(["bc", "bc_continuous"])]).reset_index()
     assert list(zip(t2["algorithm"], t2["head"])) == [("BC", "l2")]
 
 
@@ -730,7 +735,8 @@ def test_an_environment_serves_every_layout_of_its_block_count_with_the_same_epi
     eps = EV.make_episodes(demos, 2, seed=3)  # a_bc x2, ab x2, ab_c x2, abc x2
     built = []
     real_new_env = lockstep._new_env
-    monkeypatch.setattr(lockstep, "_new_env", lambda lay, *a: built.append(lay) or real_new_env(lay, *a))
+    monkeypatch.setattr(lockstep, "_new_env",
+                        lambda lay, *a: built.append(lay) or real_new_env(lay, *a))
     pooled, _ = EV.run_episodes(EV.ScriptedSpec(0.1), eps, batch_envs=2)
     assert sorted(built) == ["a bc", "a bc", "ab", "ab"]  # ab c and abc reused a bc's two
     monkeypatch.setattr(lockstep, "_new_env", real_new_env)

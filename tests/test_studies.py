@@ -1,4 +1,5 @@
-"""Studies of trained stacking policies (osil.stacking.reports and the held-out and relabelled data) and the tests behind them
+"""Studies of trained stacking policies (osil.stacking.reports and the held-out and relabelled
+data) and the tests behind them
 (osil.significance): ensembles on paired episodes, relabellings, one episode watched."""
 
 from __future__ import annotations
@@ -242,7 +243,8 @@ def test_the_ensemble_sweep_runs_every_size_on_the_same_episodes(monkeypatch, ci
 
     sc = load_config("stacking_studies", "ci", ensemble_sizes=(1, 2),
                      ensemble_min_episodes_per_cell=3)
-    w = workload.studies_workload(cfg, sc, data)  # counts what the sweep ran: one new size (2 is the main's)
+    # counts what the sweep ran: one new size (2 is the main's)
+    w = workload.studies_workload(cfg, sc, data)
     assert w.loc[("ensemble sweep", "sizes [1]", "episodes"), "count"] == len(one)
     assert w.loc[("ensemble sweep", "sizes [1]", "episodes"), "max_steps"] >= one["steps"].sum()
     pairs = ensembles.ensemble_pairs(sweep, reference=1)

@@ -7,9 +7,9 @@ training demonstration of its task; label every visited state with the scripted 
 noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: continuous labels where the
 collection demonstrator's jump, see its comment; computed from the observation alone);
 store each rollout as a :class:`~osil.data.hdf5.StoredDemo` of that task (``actions`` = what
-the policy did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them with the
-earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the policy keeps
-conditioning on expert demonstrations (:class:`.policy.PairSampler` ``extra``).
+the policy did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them
+with the earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the
+policy keeps conditioning on expert demonstrations (:class:`.policy.PairSampler` ``extra``).
 
 Each distinct visited state is kept once (:func:`distinct_steps`): a policy that stalls repeats
 one state for the rest of the episode (measured: 87 of 240 round-1 rollouts timed out, most of

@@ -11,7 +11,6 @@ import pandas as pd
 from osil.stacking.config import StackingConfig
 from osil.stacking.data import heldout, relabelled, splits
 from osil.stacking.data.dataset import layout_of
-from osil.stacking.data.splits import task_layouts
 from osil.stacking.learning import evaluation
 from osil.stacking.learning.experiment import resolve_methods
 from osil.stacking.learning.runs import Run
@@ -50,7 +49,7 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     sps = cfg.eval_steps_per_stage or STEPS_PER_STAGE  # the policies' time limit per stage
     run = Run.of(cfg)
     methods = resolve_methods(cfg, methods or cfg.methods)
-    lays = task_layouts(cfg, run.data_config)
+    lays = splits.task_layouts(cfg, run.data_config)
     train = lays["train"]
     heldout = train + lays["test"]
     train_stages = sum(len(lay.stages) for lay in train)  # (task, stage start) pairs
