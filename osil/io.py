@@ -244,8 +244,6 @@ def cached_pickle(path: str | Path, fn: Callable[[Path], Any]) -> Any:
     """``path``'s result, or ``fn(parts_dir)`` saved there: the computation keeps its finished
     parts under :func:`parts_dir` (a killed run resumes from them), removed once the whole
     result is saved."""
-    import shutil
-
     path = Path(path)
     if path.exists():
         return load_pickle(path)

@@ -141,7 +141,7 @@ def test_an_edit_to_the_code_of_notebook_04s_own_results_moves_their_keys(tmp_pa
                                    lambda s: s + "\n"), cache)
     seeds = _cache_paths(_copy_with(
         tmp_path, "seeds", "stacking/data/relabelled.py",
-        lambda s: s.replace('"relabel", str(lay), start', '"relabel again", str(lay), start')),
+        lambda s: s.replace('lays], "relabel")', 'lays], "relabel again")')),
         cache)
     slots = _cache_paths(_copy_with(
         tmp_path, "slots", "stacking/data/heldout.py",

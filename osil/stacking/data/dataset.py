@@ -200,6 +200,14 @@ def collection_shards(cfg: StackingDataConfig, split: str) -> list[dict]:
         jobs = [(lay, cfg.test_demos_per_task) for lay in lays["train"] + lays["test"]]
     else:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    return shards_of(cfg, jobs, split)
+
+
+def shards_of(cfg: StackingDataConfig, jobs: Sequence[tuple[Layout, int]], label: str
+              ) -> list[dict]:
+    """Collection jobs of ``cfg.demos_per_shard`` demonstrations for ``(layout, total)`` in
+    ``jobs``, each seeded by ``(cfg.seed, label, layout, first index)``: what a killed
+    collection resumes from."""
     shards = []
     for lay, total in jobs:
         for start in range(0, total, cfg.demos_per_shard):
@@ -207,7 +215,7 @@ def collection_shards(cfg: StackingDataConfig, split: str) -> list[dict]:
             shards.append({
                 "layout": str(lay), "count": count, "noise_std": cfg.noise_std,
                 "bins": tuple(cfg.bins), "max_attempts": cfg.max_attempts_per_demo * count,
-                "seed": seed_for(cfg.seed, split, str(lay), start),
+                "seed": seed_for(cfg.seed, label, str(lay), start),
             })
     return shards
 

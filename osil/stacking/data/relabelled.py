@@ -4,7 +4,7 @@ with the data config's demonstrator and noise from seeds of their own."""
 
 from __future__ import annotations
 
-from osil.config import config_hash, load_config, seed_for
+from osil.config import config_hash, load_config
 from osil.data.hdf5 import StoredDemo
 from osil.io import cache_dir
 from osil.provenance import code_version
@@ -63,21 +63,13 @@ def relabelled_demos(cfg: StackingConfig, layout: str = RELABEL_LAYOUT,
     from osil.config import config_dict
     from osil.data.collect import collect_sharded
     from osil.data.hdf5 import DemoFile
-    from osil.stacking.data.dataset import collect_shard
+    from osil.stacking.data.dataset import collect_shard, shards_of
 
     if demos_per_task < 1:
         raise ValueError(f"demos_per_task must be >= 1, got {demos_per_task}")
     dcfg = load_config("stacking_data", cfg.data_scale)
     lays = relabellings(layout)
-    shards = []
-    for lay in lays:
-        for start in range(0, demos_per_task, dcfg.demos_per_shard):
-            count = min(dcfg.demos_per_shard, demos_per_task - start)
-            shards.append({
-                "layout": str(lay), "count": count, "noise_std": dcfg.noise_std,
-                "bins": tuple(dcfg.bins), "max_attempts": dcfg.max_attempts_per_demo * count,
-                "seed": seed_for(dcfg.seed, "relabel", str(lay), start),
-            })
+    shards = shards_of(dcfg, [(lay, demos_per_task) for lay in lays], "relabel")
     path = _relabel_path(dcfg, layout, demos_per_task)
     key = _relabel_key(dcfg, layout, demos_per_task)
     collect_sharded(

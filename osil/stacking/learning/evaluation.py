@@ -42,11 +42,9 @@ from osil.executor import run_jobs
 from osil.nn import set_torch_threads
 from osil.stacking.data.dataset import layout_of, seed_for
 from osil.stacking.learning import lockstep
-from osil.stacking.world.outcomes import Outcome
 from osil.stats import Rate
 from osil.train import Callback
 
-SUCCESS = Outcome.SUCCESS.value
 # What identifies one episode across evaluations of the same episode list.
 EPISODE_KEY = ("task", "episode", "start_stage")
 
