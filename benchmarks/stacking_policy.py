@@ -1,8 +1,24 @@
 """Speed of the block-stacking policy: training, acting, batched evaluation (one run, ratios).
 
-    python benchmarks/stacking_policy.py [--iters 5] [--episodes 256]
+    python benchmarks/stacking_policy.py [--rounds 3] [--eval-episodes 32] [--levers]
 
-Prints, measured in this run:
+Prints, measured in this run, before / after: the network's reference implementation
+(``osil.stacking.learning.network.reference_implementation``) against the default one (fused
+scoring, grouped observations, the first read once per episode); one spawned process per
+variant, interleaved rounds, medians:
+
+* training samples/s on real demonstrations of mixed lengths (scripted, ``--mixed-demos`` per
+  layout, two training layouts of every stage count 1-7) through the real sampler, collation,
+  temporal dropout, loss and Adamax step, ``small``'s network and batch, 1 and 2 threads; the
+  paper's network (D=64) on the same batches, 1 and 2 threads;
+* the FLOP of a ``small`` step (``torch.utils.flop_counter``) and its GFLOP/s next to the rate
+  of its own matrix products replayed alone (every mm/addmm/bmm of a step, forward and
+  backward, recorded by a dispatch mode) and of a 1024^3 product;
+* policy ms per environment step, 16 environments in one forward, the 10-copy ensemble;
+* evaluation episodes/s end to end, 16 environments in lockstep, the 10-copy ensemble (untrained
+  ``small`` network, episodes run to their limit), on a 3-block and on a 10-block layout.
+
+With ``--levers``, then:
 
 * training samples/s (T=50 downsampled steps, 10 blocks, 64 observations over 8
   demonstrations, paper-size network D=64) at 1 and 2 torch threads;
@@ -31,6 +47,7 @@ from __future__ import annotations
 import argparse
 import time
 
+import numpy as np
 import torch
 
 from osil.nn import set_torch_threads
@@ -73,7 +90,6 @@ def training_rate(threads: int, iters: int) -> float:
 def mixed_length_demos(per_layout: int, layouts_per_stage: int = 2) -> dict:
     """``{task: [StoredDemo]}``: noisy scripted demonstrations (as collected) of the first
     ``layouts_per_stage`` training layouts of every stage count 1-7."""
-    import numpy as np
 
     from osil.config import load_config, seed_for
     from osil.stacking.data.dataset import episode_to_demo, task_name, task_set
@@ -101,8 +117,6 @@ def mixed_length_rate(demos: dict, grouping: str, max_per_stage: int, iters: int
     """Samples/s (1 thread) of ``small``'s full-demonstration training on ``demos``, and the
     mean frames a batch's demonstrations are padded to (after temporal dropout)."""
     import dataclasses
-
-    import numpy as np
 
     from osil.config import load_config
     from osil.nn.weightnorm import data_dependent_init
@@ -194,6 +208,239 @@ def evaluation_rate(demos, episodes: int, workers: int, head: str = "discrete") 
     return {"episodes_per_s": episodes / stats["wall_s"], **stats}
 
 
+# ----------------------------------------------------------------------------------------------
+# before / after: the network's reference implementation against the default one
+# ----------------------------------------------------------------------------------------------
+# Each variant runs in a process of its own (spawned, so that neither inherits the other's
+# allocator state or warmed caches), all on the same demonstrations and batches; the main
+# process asks them for one round at a time in turn, so that the machine's load moves every
+# variant alike, and prints medians over rounds.
+VARIANTS = {"before": "reference", "after": "fused"}  # name -> network implementation
+# An untrained policy runs every episode to its time limit; the policy's share of an episode
+# grows with the block count (the neighbourhood attention is quadratic in it).
+EVAL_LAYOUT = "ab c"  # 3 blocks, 2 stages
+EVAL_LAYOUT_LARGE = "abcde fghij"  # 10 blocks, 8 stages
+
+
+def _matmul_shapes(step) -> list[tuple[str, tuple, tuple]]:
+    """The (op, shape of a, shape of b) of every matrix product one call of ``step`` makes,
+    forward and backward."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+
+    aten = torch.ops.aten
+    ops = {aten.mm.default: "mm", aten.addmm.default: "addmm", aten.bmm.default: "bmm"}
+    seen = []
+
+    class Record(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            if func in ops:
+                a, b = (args[1], args[2]) if func is aten.addmm.default else args[:2]
+                seen.append((ops[func], tuple(a.shape), tuple(b.shape)))
+            return func(*args, **(kwargs or {}))
+
+    with Record():
+        step()
+    return seen
+
+
+def matmul_rate(shapes, reps: int = 5) -> float:
+    """GFLOP/s of the products ``shapes`` replayed back to back (fresh operands, 2 FLOP per
+    multiply-add): the machine's matmul rate at the network's own shapes."""
+    flops, args = 0, []
+    for op, a, b in shapes:
+        x, y = torch.randn(a), torch.randn(b)
+        args.append((op, x, y, torch.randn(a[0], b[-1]) if op == "addmm" else None))
+        flops += 2 * np.prod(a) * b[-1]
+    best = float("inf")
+    for _ in range(reps):
+        tic = time.perf_counter()
+        for op, x, y, bias in args:
+            if op == "mm":
+                torch.mm(x, y)
+            elif op == "bmm":
+                torch.bmm(x, y)
+            else:
+                torch.addmm(bias, x, y)
+        best = min(best, time.perf_counter() - tic)
+    return flops / best / 1e9
+
+
+def square_matmul_rate(n: int = 1024, reps: int = 5) -> float:
+    x, y = torch.randn(n, n), torch.randn(n, n)
+    torch.mm(x, y)
+    best = float("inf")
+    for _ in range(reps):
+        tic = time.perf_counter()
+        torch.mm(x, y)
+        best = min(best, time.perf_counter() - tic)
+    return 2 * n**3 / best / 1e9
+
+
+class _Workload:
+    """One variant's training, acting and evaluation, built the same way in every process."""
+
+    def __init__(self, demos: dict, eval_demos: dict, eval_episodes: int):
+        import copy
+        import dataclasses
+
+        from osil.config import load_config
+        from osil.stacking.learning.policy import (
+            LearnedPolicy,
+            PairSampler,
+            build_net,
+            make_batch_fn,
+        )
+        from osil.stacking.learning.runs import Run
+
+        cfg = load_config("stacking", "small")
+        self.samples = cfg.batch_tasks * cfg.pairs_per_demo
+        small = Run.of(cfg).net_config("bc")
+        paper = load_config("stacking", "paper")
+        paper_net = dataclasses.replace(small, D=paper.D, hidden=tuple(paper.hidden))
+        rng = np.random.default_rng(0)
+        batch_fn = make_batch_fn(PairSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo))
+        self.batches = [batch_fn(rng) for _ in range(12)]
+        self.nets = {name: build_net(nc, demos, seed=0, batch_tasks=cfg.batch_tasks,
+                                     pairs_per_demo=cfg.pairs_per_demo)
+                     for name, nc in (("small", small), ("paper", paper_net))}
+        self.opts = {k: torch.optim.Adamax(n.parameters(), lr=1e-3, foreach=True)
+                     for k, n in self.nets.items()}  # as osil.train.Trainer
+        conds = [d for ds in demos.values() for d in ds][:16]
+        self.policy = LearnedPolicy(copy.deepcopy(self.nets["small"]).eval(), conds, copies=10,
+                                    seed=0)
+        self.obs = [{"block_rel": d.obs["block_rel"][0], "gripper_state": d.obs["gripper_state"][0]}
+                    for d in conds]
+        self.eval_demos, self.eval_episodes = eval_demos, eval_episodes
+
+    def step(self, name: str, batch) -> None:
+        from osil.stacking.learning.policy import loss_fn
+
+        net, opt = self.nets[name], self.opts[name]
+        net.train()
+        loss = loss_fn(net, batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    def train(self, name: str, threads: int = 1) -> float:
+        """Samples/s of training steps over the fixed batches."""
+        torch.set_num_threads(threads)
+        self.step(name, self.batches[0])
+        tic = time.perf_counter()
+        for b in self.batches[1:]:
+            self.step(name, b)
+        dt = time.perf_counter() - tic
+        torch.set_num_threads(1)
+        return self.samples * (len(self.batches) - 1) / dt
+
+    def act(self, calls: int = 20) -> float:
+        """Policy ms per environment step, 16 environments in one forward, 10 copies."""
+        self.policy.act(self.obs)
+        tic = time.perf_counter()
+        for _ in range(calls):
+            self.policy.act(self.obs)
+        return 1e3 * (time.perf_counter() - tic) / calls / len(self.obs)
+
+    def evaluate(self, layout: str, episodes: int) -> float:
+        """Evaluation episodes/s end to end on ``layout``, in this process (``small``'s
+        untrained network, 10 copies, 16 environments in lockstep)."""
+        from osil.stacking.learning import evaluation as EV
+
+        spec = EV.NetSpec.from_net(self.nets["small"].eval(), copies=10)
+        eps = EV.make_episodes({layout.replace(" ", "_"): self.eval_demos[layout]}, episodes,
+                               seed=0)
+        _, stats = EV.run_episodes(spec, eps, workers=1, batch_envs=16)
+        return episodes / stats["wall_s"]
+
+    def flops(self) -> dict:
+        """FLOP of one ``small`` training step, its matrix products' own rate, 1024^3's rate."""
+        from torch.utils.flop_counter import FlopCounterMode
+
+        b = self.batches[0]
+        with FlopCounterMode(display=False) as fc:
+            self.step("small", b)
+        shapes = _matmul_shapes(lambda: self.step("small", b))
+        return {"gflop": fc.get_total_flops() / 1e9, "samples": self.samples,
+                "mm_rate": matmul_rate(shapes),
+                "square_rate": square_matmul_rate()}
+
+
+def _variant_worker(conn, impl: str, payload: dict) -> None:
+    import contextlib
+
+    torch.set_flush_denormal(True)
+    torch.set_num_threads(1)
+    from osil.stacking.learning.network import reference_implementation
+
+    with reference_implementation() if impl == "reference" else contextlib.nullcontext():
+        work = _Workload(**payload)
+        conn.send(work.flops())
+        while conn.recv() is not None:
+            conn.send({"train": work.train("small"), "train_2_threads": work.train("small", 2),
+                       "paper": work.train("paper"), "paper_2_threads": work.train("paper", 2),
+                       "act_ms": work.act(),
+                       "eval": work.evaluate(EVAL_LAYOUT, work.eval_episodes),
+                       "eval_large": work.evaluate(EVAL_LAYOUT_LARGE, 16)})
+
+
+def compare(demos: dict, rounds: int, eval_episodes: int) -> None:
+    import multiprocessing as mp
+    import statistics
+
+    ctx = mp.get_context("spawn")
+    payload = {"demos": demos,
+               "eval_demos": {lay: scripted_demos(lay, 2)
+                              for lay in (EVAL_LAYOUT, EVAL_LAYOUT_LARGE)},
+               "eval_episodes": eval_episodes}
+    workers, first = {}, {}
+    for name, impl in VARIANTS.items():
+        ours, theirs = ctx.Pipe()
+        proc = ctx.Process(target=_variant_worker, args=(theirs, impl, payload))
+        proc.start()
+        workers[name] = (proc, ours)
+        first[name] = ours.recv()  # one at a time: the FLOP counts run alone too
+    results = {name: [] for name in VARIANTS}
+    for _ in range(rounds):
+        for name, (_, conn) in workers.items():
+            conn.send("round")
+            results[name].append(conn.recv())
+    for proc, conn in workers.values():
+        conn.send(None)
+        proc.join()
+
+    med = {name: {k: statistics.median(x[k] for x in rs) for k in rs[0]}
+           for name, rs in results.items()}
+    base = med["before"]
+    print(f"before / after: the network's reference implementation against the default one; "
+          f"medians of {rounds} interleaved rounds, 1 thread unless stated, one process per "
+          "variant")
+    rows = [("train", "training samples/s, small, mixed lengths", "x"),
+            ("paper", "training samples/s, paper network (D=64), same batches", "x"),
+            ("train_2_threads", "training samples/s, small, 2 threads", "x"),
+            ("paper_2_threads", "training samples/s, paper network, 2 threads", "x"),
+            ("act_ms", "policy ms per env step, 16 environments, 10 copies", "/"),
+            ("eval", f"evaluation episodes/s, {EVAL_LAYOUT!r} ({eval_episodes} episodes)", "x"),
+            ("eval_large", f"evaluation episodes/s, {EVAL_LAYOUT_LARGE!r} (16 episodes)", "x")]
+    print(f"  {'':58s}" + "".join(f"{n:>24s}" for n in VARIANTS))
+    for key, label, kind in rows:
+        cells = []
+        for name in VARIANTS:
+            v = med[name][key]
+            ratio = v / base[key] if kind == "x" else base[key] / v
+            cells.append(f"{v:9.2f} ({ratio:4.2f}x)")
+        print(f"  {label:58s}" + "".join(f"{c:>24s}" for c in cells))
+    for name in VARIANTS:
+        f, m = first[name], med[name]
+        step_s = f["samples"] / m["train"]
+        rate = f["gflop"] / step_s
+        print(f"  {name}: a small training step is {f['gflop']:.2f} GFLOP at {rate:.1f} GFLOP/s, "
+              f"{100 * rate / f['mm_rate']:.0f}% of its matrix products' own rate "
+              f"({f['mm_rate']:.1f} GFLOP/s replayed alone; 1024^3: {f['square_rate']:.1f})")
+    a = med["after"]
+    print(f"  2 threads against 1 (after): {a['train_2_threads'] / a['train']:.2f}x at small, "
+          f"{a['paper_2_threads'] / a['paper']:.2f}x for the paper network")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--iters", type=int, default=5, help="timed training iterations")
@@ -205,9 +452,19 @@ def main(argv=None):
     p.add_argument("--mixed-iters", type=int, default=40,
                    help="timed iterations per mixed-length setting")
     p.add_argument("--only-mixed", action="store_true", help="only the mixed-length rates")
+    p.add_argument("--rounds", type=int, default=3, help="interleaved before/after rounds")
+    p.add_argument("--eval-episodes", type=int, default=32,
+                   help="evaluation episodes per before/after round")
+    p.add_argument("--levers", action="store_true",
+                   help="after the before/after comparison: batch grouping and frame caps, "
+                        "threads, batched acting, float64, worker processes")
     args = p.parse_args(argv)
 
     demos = mixed_length_demos(args.mixed_demos)
+    if not args.only_mixed:
+        compare(demos, args.rounds, args.eval_episodes)
+        if not args.levers:
+            return
     base = None
     print(f"mixed-length training ({len(demos)} layouts of 1-7 stages, {args.mixed_demos} "
           "demonstrations each; small's network and batch, 1 thread):")

@@ -1,7 +1,7 @@
 """Where the stacking network's time goes: torch.profiler on training steps and on batched
 acting steps of the ``small`` preset's network (1 thread).
 
-    python benchmarks/stacking_profile.py [--per-layout 3] [--rows 12]
+    python benchmarks/stacking_profile.py [--per-layout 3] [--rows 12] [--reference]
 
 * training: the full-demonstration network (``bc``) on mixed-length batches of scripted
   demonstrations (``--per-layout`` per layout, two training layouts of every stage count 1-7,
@@ -9,6 +9,9 @@ acting steps of the ``small`` preset's network (1 thread).
   and loss; prints ms per step, samples/s and the ops by self CPU time over 10 steps;
 * acting: the same network (untrained) with the evaluation's 10-copy ensemble and 16
   environments in one forward; prints ms per environment step and the ops over 20 calls.
+
+``--reference`` profiles the network's reference implementation
+(``network.reference_implementation()``, the plain torch composition) instead of the default one.
 
 Run it on a quiet machine: the table is a share of this process's time, the ms are wall time.
 """
@@ -27,6 +30,21 @@ sys.path.insert(0, str(Path(__file__).parent))
 
 
 def main(argv=None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--per-layout", type=int, default=3, help="demonstrations per layout")
+    p.add_argument("--rows", type=int, default=25, help="ops listed per table")
+    p.add_argument("--reference", action="store_true",
+                   help="profile the network's reference implementation")
+    args = p.parse_args(argv)
+    if args.reference:
+        from osil.stacking.learning.network import reference_implementation
+
+        with reference_implementation():
+            return _profile(args)
+    return _profile(args)
+
+
+def _profile(args) -> None:
     import stacking_policy
     from torch.profiler import ProfilerActivity, profile
 
@@ -42,10 +60,6 @@ def main(argv=None) -> None:
     )
     from osil.stacking.learning.runs import Run
 
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--per-layout", type=int, default=3, help="demonstrations per layout")
-    p.add_argument("--rows", type=int, default=25, help="ops listed per table")
-    args = p.parse_args(argv)
     set_torch_threads(1)
     demos = stacking_policy.mixed_length_demos(args.per_layout)
     cfg = load_config("stacking", "small")

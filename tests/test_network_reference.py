@@ -4,12 +4,22 @@ so that a faster implementation of the same network can be shown to compute the 
 
 Inputs are synthetic demonstrations of mixed lengths and block counts (what a `small` batch
 mixes), drawn from fixed seeds; the networks are the `bc` networks of the `small` and `paper`
-presets (`small`'s with both heads). Tolerances: training losses to 2e-6 relative over 6
-Adamax steps (:data:`LOSS_RTOL`: float32 sums may be reordered by a faster kernel), l2-head
-actions to 1e-6 (they are computed in float64), discrete-head greedy bins exactly.
+presets (`small`'s with both heads). Tolerances: the first training loss to 2e-6 relative
+(:data:`LOSS_RTOL`), the next five to 1e-4 (:data:`LATER_LOSS_RTOL`), l2-head actions to 1e-5
+after the six steps, discrete-head greedy bins exactly.
+
+The fixture holds the outputs of the reference implementation
+(``network.reference_implementation()``, the plain torch composition; the test checks that
+it still reproduces them) and the test compares the fused implementation against it:
+float32 rounding (``tanh`` as ``2 sigmoid(2x) - 1``, reordered sums) moves the first loss by
+~1e-7. Adamax's first steps are sign-like (a step moves every parameter by about the learning
+rate, whatever the gradient's size), so a near-zero gradient element whose sign the rounding
+flips moves its parameter by a whole step: measured, the later losses move by up to 3.4e-5
+(the paper network) and l2 actions by 1.4e-6; one output bias moved by 0.05 moves the first
+loss by 2e-5, ten times its tolerance (:func:`test_the_reference_sees_a_changed_network`).
 
 Regenerate the fixture only when the network itself is meant to change (not for a speed-up):
-``python tests/test_network_reference.py``.
+``python tests/test_network_reference.py --write``.
 """
 
 from __future__ import annotations
@@ -30,9 +40,12 @@ CASES = {  # name -> (scale of the stacking preset whose "bc" network it is, act
     "paper_discrete": ("paper", "discrete"),
 }
 STEPS = 6
-# Training losses agree to this relative tolerance: float32 sums reordered by another kernel
-# move a loss by ~1e-7 relative; a real change to the network moves it by far more.
+# The first training loss agrees to this relative tolerance: float32 sums reordered by another
+# kernel move it by ~1e-7 relative; a real change to the network moves it by far more.
 LOSS_RTOL = 2e-6
+# The later ones: after Adamax's sign-like first steps (see the module docstring)
+LATER_LOSS_RTOL = 1e-4
+L2_ACTION_ATOL = 1e-5
 
 
 def _demos(seed: int = 0) -> dict[str, list[StoredDemo]]:
@@ -112,7 +125,9 @@ def computed() -> dict:
 @pytest.mark.parametrize("case", list(CASES))
 def test_training_losses_equal_the_reference(computed, case):
     want = json.loads(FIXTURE.read_text())[case]["losses"]
-    np.testing.assert_allclose(computed[case]["losses"], want, rtol=LOSS_RTOL, atol=0)
+    got = computed[case]["losses"]
+    np.testing.assert_allclose(got[0], want[0], rtol=LOSS_RTOL, atol=0)
+    np.testing.assert_allclose(got[1:], want[1:], rtol=LATER_LOSS_RTOL, atol=0)
 
 
 @pytest.mark.parametrize("case", list(CASES))
@@ -122,7 +137,20 @@ def test_greedy_actions_equal_the_reference(computed, case):
     if CASES[case][1] == "discrete":
         np.testing.assert_array_equal(got, want)  # bin centres: a changed bin is a changed act
     else:
-        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+        np.testing.assert_allclose(got, want, rtol=0, atol=L2_ACTION_ATOL)
+
+
+def test_the_reference_implementation_still_gives_the_fixture():
+    """The kept reference path (what the benchmarks time as "before") reproduces the saved
+    outputs exactly: the fixture and the reference describe one implementation."""
+    from osil.stacking.learning.network import reference_implementation
+
+    with reference_implementation():
+        ref = reference_outputs()
+    want = json.loads(FIXTURE.read_text())
+    for case in CASES:
+        np.testing.assert_array_equal(ref[case]["losses"], want[case]["losses"])
+        np.testing.assert_array_equal(ref[case]["actions"], want[case]["actions"])
 
 
 def test_the_reference_sees_a_changed_network(computed):
@@ -147,6 +175,14 @@ def test_the_reference_sees_a_changed_network(computed):
 
 
 if __name__ == "__main__":
+    import sys
+
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python tests/test_network_reference.py --write  (rewrites the fixture "
+                 "from the reference implementation; only when the network is meant to change)")
+    from osil.stacking.learning.network import reference_implementation
+
     FIXTURE.parent.mkdir(exist_ok=True)
-    FIXTURE.write_text(json.dumps(reference_outputs(), indent=1) + "\n")
+    with reference_implementation():
+        FIXTURE.write_text(json.dumps(reference_outputs(), indent=1) + "\n")
     print(f"wrote {FIXTURE}")

@@ -207,6 +207,82 @@ def test_demo_index_equals_repeating_the_demonstrations():
     torch.testing.assert_close(net(rep, obs), shared, atol=1e-5, rtol=0)
 
 
+# ------------------------------------------------------------------------------ fused vs reference
+
+
+def _loss_and_grads(net, demo, obs, index, target):
+    net.zero_grad(set_to_none=True)
+    loss = net.loss(net(demo, obs, index, generator=gen(4)), target)
+    loss.backward()
+    grads = {n: p.grad.clone() for n, p in net.named_parameters() if p.grad is not None}
+    return float(loss.detach()), grads, net.attention_maps()
+
+
+@pytest.mark.parametrize("head", ["discrete", "continuous"])
+@pytest.mark.parametrize("index", [[0, 0, 1, 1, 2, 2], [0, 1, 0, 2, 1, 2], DEMO_INDEX.tolist()])
+def test_fused_network_equals_the_reference_implementation(head, index, monkeypatch):
+    """The fused hot path (osil.nn.scoring, observations grouped per demonstration, step 0's
+    read once per row, the one-sigmoid LSTM gates) computes the reference implementation's
+    loss, gradients and attention maps, for grouped observations (2 per demonstration), for 2
+    per demonstration in another order, and for an arbitrary demo_index."""
+    from osil.nn import scoring
+    from osil.stacking.learning.network import reference_implementation
+
+    monkeypatch.setattr(scoring, "_FUSED_MIN_ELEMENTS", 0)  # the fused node even at this size
+    net = make_net(action_head=head).train()
+    demo = make_demo(LENGTHS, NBLOCKS, seed=12)
+    index = torch.tensor(index)
+    obs = make_obs(index.tolist(), NBLOCKS, seed=13)
+    target = torch.rand(len(index), 4, generator=gen(14)) * 2 - 1
+    data_dependent_init(net, demo, obs, index, generator=gen(4))
+    loss, grads, maps = _loss_and_grads(net, demo, obs, index, target)
+    with reference_implementation():
+        ref_loss, ref_grads, ref_maps = _loss_and_grads(net, demo, obs, index, target)
+    assert abs(loss - ref_loss) <= 1e-6 * abs(ref_loss)
+    assert grads.keys() == ref_grads.keys()
+    for name, g in ref_grads.items():  # float32 rounding, relative to each gradient's size
+        assert float((grads[name] - g).norm()) <= 5e-5 * float(g.norm()) + 1e-9, name
+    assert maps.keys() == ref_maps.keys()
+    for name, m in ref_maps.items():
+        torch.testing.assert_close(maps[name], m, rtol=0, atol=1e-6, msg=name)
+
+
+def test_the_first_read_once_per_episode_gives_the_same_actions():
+    """Step 0's temporal read computed once per embedding (what an actor caches for an episode)
+    and cropped to a pass's frames and blocks gives the actions and maps of the pass that
+    computes it, and those of the reference implementation."""
+    from osil.stacking.learning.network import reference_implementation
+
+    net = make_net(action_head="continuous", dropout_p=0.5).double().eval()
+    demo = make_demo(LENGTHS, NBLOCKS, seed=15)
+    demo = DemoBatch(demo.blocks.double(), demo.robot.double(), demo.mask, demo.block_mask)
+    emb = net.embed_demo(demo, generator=gen(5), copies=3)
+    obs = make_obs([0, 1, 2], NBLOCKS, seed=16)
+    obs = Observation(obs.blocks.double(), obs.robot.double())
+    plain = net.act(emb, obs)
+    maps = net.attention_maps()
+    with torch.no_grad():
+        emb.first_read = net.context_net.first_read(emb)
+    torch.testing.assert_close(net.act(emb, obs), plain, rtol=0, atol=1e-12)
+    cached = net.attention_maps()
+    for name in ("temporal/0", "temporal/1", "final"):
+        torch.testing.assert_close(cached[name], maps[name], rtol=0, atol=1e-12, msg=name)
+    with reference_implementation():
+        torch.testing.assert_close(net.act(emb, obs), plain, rtol=0, atol=1e-12)
+    # slots 1 and 2 alone: their rows cropped to the frames and blocks they use
+    idx = (torch.arange(3)[:, None] * 3 + torch.tensor([1, 2])[None, :]).reshape(-1)  # (K*2,)
+    frames = int(emb.time_mask[idx].sum(1).max())
+    assert frames < emb.h.shape[1]  # demonstration 0 is the longest: a real crop
+    cut = emb.crop(frames, 3)
+    assert cut.h.shape[1:3] == (frames, 3) and cut.first_read[0].shape[-1] == frames
+    one = Observation(obs.blocks[1:, :3], obs.robot[1:])
+    small = DemoEmbedding(cut.h[idx], cut.time_mask[idx], cut.block_mask[idx], 3,
+                          tuple(x[idx] for x in cut.first_read))
+    torch.testing.assert_close(net.act(small, one), plain[1:], rtol=0, atol=1e-12)
+    torch.testing.assert_close(net.attention_maps()["temporal/0"],
+                               maps["temporal/0"][idx, :, :frames], rtol=0, atol=1e-12)
+
+
 # ------------------------------------------------------------------------------ masking
 
 

@@ -48,19 +48,41 @@ at test time: the network is trained on ~T/20 steps), ``"final_state"`` = last r
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
 from osil.nn.attention import SoftAttention, soft_attention
+from osil.nn.scoring import additive_logits, fast_tanh
 from osil.nn.weightnorm import WNConv1d, WNLinear
 
 _NEG = -1e9  # logit of a bin a dimension does not have
+
+# The implementation of the attentions' hot path. "fused": the scoring of
+# osil.nn.scoring.additive_logits, observations grouped per demonstration row, step 0's temporal
+# read once per row (ContextNetwork); "reference": the plain torch composition these replace
+# (torch.tanh under autograd, the embedding copied per observation), the same function up to
+# float32 rounding. Only tests and benchmarks/stacking_policy.py switch to the reference
+# (:func:`reference_implementation`).
+_IMPL = {"fused": True}
+
+
+@contextlib.contextmanager
+def reference_implementation():
+    """Run the network's reference implementation inside the ``with`` block (see ``_IMPL``)."""
+    before = _IMPL["fused"]
+    _IMPL["fused"] = False
+    try:
+        yield
+    finally:
+        _IMPL["fused"] = before
 
 
 # ----------------------------------------------------------------------------------------------
@@ -164,6 +186,73 @@ class StackingNetConfig:
 
 
 # ----------------------------------------------------------------------------------------------
+# the action representation
+
+
+class ActionGrid:
+    """The discrete head's action grid, its one definition: ``bins[a]`` points per dimension,
+    evenly spaced over ``[low[a], high[a]]`` with both ends included (an odd count has an exact
+    0). A continuous action maps to its nearest point (``to_bins``, ties to the even index);
+    :meth:`represent` is the best a perfectly trained discrete head can do for a label, which
+    is what the ceiling of ``osil.stacking.learning.ceiling`` acts with."""
+
+    def __init__(self, bins: Sequence[int], low: Sequence[float], high: Sequence[float]):
+        self.bins, self.low, self.high = tuple(int(n) for n in bins), tuple(low), tuple(high)
+        if min(self.bins) < 2:
+            raise ValueError("every action dimension needs at least 2 bins")
+
+    @classmethod
+    def of(cls, cfg: StackingNetConfig) -> ActionGrid:
+        return cls(cfg.bins, cfg.action_low, cfg.action_high)
+
+    def centers(self) -> Tensor:
+        """(A, max bins): the points of each dimension, zero-padded to the longest."""
+        out = torch.zeros(len(self.bins), max(self.bins))  # (A, max_bins)
+        for a, (n, lo, hi) in enumerate(zip(self.bins, self.low, self.high, strict=True)):
+            out[a, :n] = lo + (hi - lo) * torch.arange(n) / (n - 1)
+        return out
+
+    def boundaries(self, dim: int) -> np.ndarray:
+        """The ``bins[dim] - 1`` values halfway between neighbouring points of ``dim``: a label
+        there is a tie."""
+        n, lo, hi = self.bins[dim], self.low[dim], self.high[dim]
+        return lo + (hi - lo) * (np.arange(n - 1) + 0.5) / (n - 1)
+
+    def to_bins(self, actions: Tensor) -> Tensor:
+        """Continuous actions (B, A) -> index of the nearest point per dimension (B, A) long."""
+        lo = actions.new_tensor(self.low)  # (A,)
+        hi = actions.new_tensor(self.high)  # (A,)
+        n = actions.new_tensor(self.bins)  # (A,)
+        idx = torch.round((actions - lo) / (hi - lo) * (n - 1))  # (B, A)
+        return torch.minimum(idx.clamp(min=0), n - 1).long()  # (B, A)
+
+    def represent(self, actions: np.ndarray) -> np.ndarray:
+        """Actions (..., A) -> the nearest grid points (..., A), float32."""
+        a = torch.as_tensor(np.asarray(actions, np.float32)).reshape(-1, len(self.bins))
+        idx = self.to_bins(a)  # (B, A)
+        out = self.centers().gather(1, idx.t()).t()  # (B, A)
+        return out.numpy().reshape(np.shape(actions))
+
+
+def head_representation(cfg: StackingNetConfig):
+    """``f(actions (..., A)) -> actions (..., A)``: what the head of ``cfg`` can output closest
+    to a label. Discrete: the nearest grid point per dimension; continuous: the label itself
+    (clipped to the action bounds), the grip as +-1 by its sign with ``grip_loss="logistic"``
+    (the environment reads the grip by its sign either way)."""
+    if cfg.action_head == "discrete":
+        return ActionGrid.of(cfg).represent
+    low, high = np.asarray(cfg.action_low, np.float32), np.asarray(cfg.action_high, np.float32)
+
+    def continuous(actions: np.ndarray) -> np.ndarray:
+        out = np.clip(np.asarray(actions, np.float32), low, high)
+        if cfg.grip_loss == "logistic":
+            out[..., -1] = np.where(out[..., -1] >= 0, 1.0, -1.0)
+        return out
+
+    return continuous
+
+
+# ----------------------------------------------------------------------------------------------
 # data
 
 
@@ -216,13 +305,28 @@ class DemoEmbedding:
     time_mask: Tensor  # (copies*B, T') bool
     block_mask: Tensor  # (copies*B, N) bool
     copies: int = 1
+    first_read: tuple[Tensor, Tensor] | None = None
+    """the context network's step-0 temporal attention of each row, (weights (R, 1, H, T'),
+    read (R, 1, N, H*D)), when computed once for many passes (``ContextNetwork.first_read``:
+    it does not depend on the observation); ``None``: each pass computes it"""
 
     @property
     def num_demos(self) -> int:
         return self.h.shape[0] // self.copies
 
     def detach(self) -> DemoEmbedding:
-        return DemoEmbedding(self.h.detach(), self.time_mask, self.block_mask, self.copies)
+        first = None if self.first_read is None else tuple(x.detach() for x in self.first_read)
+        return DemoEmbedding(self.h.detach(), self.time_mask, self.block_mask, self.copies, first)
+
+    def crop(self, frames: int, blocks: int) -> DemoEmbedding:
+        """The first ``frames`` frames and ``blocks`` blocks of every row (views), for passes
+        whose rows use no more: padding carries weight 0."""
+        first = None
+        if self.first_read is not None:
+            w, r = self.first_read  # (R, 1, H, T'), (R, 1, N, H*D)
+            first = (w[..., :frames], r[:, :, :blocks])
+        return DemoEmbedding(self.h[:, :frames, :blocks], self.time_mask[:, :frames],
+                             self.block_mask[:, :blocks], self.copies, first)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -402,13 +506,14 @@ def _shared_query_attention(
 ) -> tuple[Tensor, Tensor]:
     """:func:`soft_attention` for one query shared by the ``H`` heads (they differ only by their
     scoring vector ``v``): ``tanh(q + c_j)`` is computed once instead of once per head and
-    scored with one matmul (same values; 2-3x faster than the expanded per-head form).
+    scored with one matmul (same values; 2-3x faster than the expanded per-head form), by
+    :func:`osil.nn.scoring.additive_logits`.
 
     q ``(..., D)``, context ``(..., N, D)``, memory ``(..., N, M)``, mask ``(..., N)`` (all
     broadcastable) -> output ``(..., H, M)``, weights ``(..., H, N)``.
     """
-    hidden = (q.unsqueeze(-2) + context).tanh_()  # (..., N, D) in place: same values
-    logits = (hidden @ attn.v.t()).transpose(-1, -2)  # (..., H, N)
+    logits = additive_logits(q.unsqueeze(-2), context, attn.v,
+                             fused=_IMPL["fused"]).transpose(-1, -2)  # (..., H, N)
     if mask is not None:
         logits = logits.masked_fill(~mask.unsqueeze(-2), _NEG)
     weights = torch.softmax(logits, dim=-1)  # (..., H, N)
@@ -479,12 +584,22 @@ class WNLSTMCell(nn.Module):
     def __init__(self, input_size: int, hidden_size: int):
         super().__init__()
         self.gates = WNLinear(input_size + hidden_size, 4 * hidden_size)
+        # sigmoid of all four gates in one op, the cell input g doubled: tanh(g) = 2 sig(2g) - 1
+        scale = torch.ones(4, hidden_size)
+        scale[2] = 2.0
+        self.register_buffer("_gate_scale", scale.reshape(-1), persistent=False)  # (4D,)
 
     def forward(self, x: Tensor, state: tuple[Tensor, Tensor], mask: Tensor | None = None):
         h, c = state  # (..., D), (..., D)
-        i, f, g, o = self.gates(torch.cat([x, h], -1), mask=mask).chunk(4, -1)  # 4 x (..., D)
-        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)  # (..., D)
-        h = torch.sigmoid(o) * torch.tanh(c)  # (..., D)
+        z = self.gates(torch.cat([x, h], -1), mask=mask)  # (..., 4D) gates i, f, g, o
+        if not _IMPL["fused"]:
+            i, f, g, o = z.chunk(4, -1)  # 4 x (..., D)
+            c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)  # (..., D)
+            h = torch.sigmoid(o) * torch.tanh(c)  # (..., D)
+            return h, (h, c)
+        i, f, g2, o = torch.sigmoid(z * self._gate_scale).chunk(4, -1)  # 4 x (..., D)
+        c = f * c + i * (g2 * 2.0 - 1.0)  # (..., D)
+        h = o * fast_tanh(c)  # (..., D)
         return h, (h, c)
 
 
@@ -536,7 +651,16 @@ class DemonstrationNetwork(nn.Module):
 class ContextNetwork(nn.Module):
     """Module 2: ``t_lstm`` steps of [temporal attention over the demonstration embedding,
     spatial attention over the current blocks, one LSTM step (per block, own weights per step)],
-    then attention with 2 fixed learned queries over the current block positions."""
+    then attention with 2 fixed learned queries over the current block positions.
+
+    Observations are processed in groups of ``P`` per demonstration row when ``demo_index``
+    lists each row ``P`` times in a row (training: ``pairs_per_demo`` observations per
+    demonstration; acting: ``P = 1``): the temporal attention then broadcasts the embedding over
+    the group instead of copying it per observation. Step 0's temporal read does not depend on
+    the observation (the LSTM state starts at zero, so its query is the query layer's bias): it
+    is computed once per demonstration row, and :meth:`first_read` lets an actor compute it once
+    per episode (:attr:`DemoEmbedding.first_read`).
+    """
 
     def __init__(self, cfg: StackingNetConfig):
         super().__init__()
@@ -559,57 +683,95 @@ class ContextNetwork(nn.Module):
 
         Logit of (time t, block j) for head k: ``v_k . tanh(q_j + h_in[t, j])`` (current block j
         queries demonstration block j); softmax over all real (t, j); summed over j.
-        q (B, N, H, D), hd (B, T, N, D), elem_mask (B, T*N) -> (B, H, T).
+        q (Bd, P, N, H, D) (``P`` observations per demonstration row), hd (Bd, T, N, D),
+        elem_mask (Bd, T*N) -> (Bd, P, H, T).
         """
-        B, T, N, D = hd.shape
+        Bd, T, N, D = hd.shape
+        P = q.shape[1]
         v = self.temporal_attn[step].v  # (H, D)
-        if not self.separate:  # one shared query: tanh once, all heads in one matmul
-            hidden = (q[:, None, :, 0] + hd).tanh_().reshape(B, T * N, D)  # (B, T*N, D)
-            logits = (hidden @ v.t()).transpose(1, 2)  # (B, H, T*N)
-            logits = logits.masked_fill(~elem_mask[:, None, :], _NEG)
-            a = torch.softmax(logits, -1).view(B, self.H, T, N)  # (B, H, T, N)
-            return a.sum(-1)  # (B, H, T)
-        groups = self.H if self.separate else 1  # a shared query: all heads in one pass
-        per = self.H // groups
-        empty = hd.new_zeros(B, T * N, 0)  # (B, T*N, 0) only the weights are needed
+        if not self.separate:  # one shared query: tanh once, all heads in one product
+            logits = additive_logits(q[:, :, None, :, 0], hd[:, None], v,
+                                     fused=_IMPL["fused"])  # (Bd, P, T, N, H)
+            logits = logits.permute(0, 1, 4, 2, 3).reshape(Bd, P, self.H, T * N)
+            logits = logits.masked_fill(~elem_mask[:, None, None, :], _NEG)
+            a = torch.softmax(logits, -1).view(Bd, P, self.H, T, N)  # (Bd, P, H, T, N)
+            return a.sum(-1)  # (Bd, P, H, T)
+        empty = hd.new_zeros(Bd, P, T * N, 0)  # (Bd, P, T*N, 0) only the weights are needed
         ws = []
-        for k in range(groups):
-            ctx = (q[:, None, :, k * per] + hd).reshape(B, T * N, D)  # (B, T*N, D) q_j + h_tj
-            zero_q = hd.new_zeros(B, per, D)  # (B, per, D) the query is folded into ctx
-            _, a = soft_attention(
-                zero_q, ctx, empty, v[k * per : (k + 1) * per], elem_mask
-            )  # (B, per, T*N)
+        for k in range(self.H):
+            ctx = (q[:, :, None, :, k] + hd[:, None]).reshape(Bd, P, T * N, D)  # q_j + h_tj
+            zero_q = hd.new_zeros(Bd, P, 1, D)  # (Bd, P, 1, D) the query is folded into ctx
+            _, a = soft_attention(zero_q, ctx, empty, v[k : k + 1],
+                                  elem_mask[:, None])  # (Bd, P, 1, T*N)
             ws.append(a)
-        a = torch.cat(ws, 1).view(B, self.H, T, N)  # (B, H, T, N)
-        return a.sum(-1)  # (B, H, T)
+        a = torch.cat(ws, 2).view(Bd, P, self.H, T, N)  # (Bd, P, H, T, N)
+        return a.sum(-1)  # (Bd, P, H, T)
+
+    @staticmethod
+    def temporal_read(w: Tensor, hd: Tensor) -> Tensor:
+        """Block i reads demonstration block i: w (Bd, P, H, T), hd (Bd, T, N, D) ->
+        (Bd, P, N, H*D), one (P*H, T) @ (T, N*D) product per demonstration row."""
+        Bd, P, H, T = w.shape
+        N, D = hd.shape[2:]
+        r = torch.bmm(w.reshape(Bd, P * H, T), hd.reshape(Bd, T, N * D))  # (Bd, P*H, N*D)
+        return r.view(Bd, P, H, N, D).transpose(2, 3).reshape(Bd, P, N, H * D)
+
+    def first_read(self, emb: DemoEmbedding) -> tuple[Tensor, Tensor]:
+        """Step 0's temporal attention of every embedding row: its query is the query layer's
+        output for the zero initial LSTM state, the same for every observation and block.
+        -> weights (Bd, 1, H, T), read (Bd, 1, N, H*D)."""
+        hd = emb.h  # (Bd, T, N, D)
+        Bd, T, N, D = hd.shape
+        zero = hd.new_zeros(1, 1, 1, D)  # the initial LSTM output of any block
+        q = _heads(self.temporal_query[0](zero), self.H, D)  # (1, 1, 1, H, D)
+        elem_mask = (emb.time_mask[:, :, None] & emb.block_mask[:, None, :]).reshape(Bd, T * N)
+        w = self.temporal_attention(0, q.expand(Bd, 1, N, self.H, D), hd, elem_mask)
+        return w, self.temporal_read(w, hd)  # (Bd, 1, H, T), (Bd, 1, N, H*D)
+
+    def _groups(self, emb: DemoEmbedding, demo_index: Tensor) -> tuple[DemoEmbedding, int]:
+        """The embedding rows the observations read, and ``P``: observations per row (see the
+        class docstring); an arbitrary ``demo_index`` copies the rows it names, ``P = 1``."""
+        Bo, Bd = demo_index.shape[0], emb.h.shape[0]
+        dev = demo_index.device
+        if Bo % Bd == 0:
+            P = Bo // Bd
+            grouped = torch.arange(Bd, device=dev).repeat_interleave(P)  # (B_obs,)
+            if (P == 1 or _IMPL["fused"]) and torch.equal(demo_index, grouped):
+                return emb, P
+        rows = DemoEmbedding(emb.h[demo_index], emb.time_mask[demo_index],
+                             emb.block_mask[demo_index])  # (B_obs, T, N, D) per observation
+        if emb.first_read is not None:
+            w0, r0 = emb.first_read
+            rows.first_read = (w0[demo_index], r0[demo_index])
+        return rows, 1
 
     def forward(
         self, emb: DemoEmbedding, obs: Observation, demo_index: Tensor
     ) -> tuple[Tensor, dict[str, Tensor]]:
         """-> context embedding (B_obs, 2 + 6H), attention weights by name."""
         D, H = self.D, self.H
-        if demo_index.shape[0] == emb.h.shape[0] and torch.equal(
-            demo_index, torch.arange(emb.h.shape[0], device=demo_index.device)
-        ):  # one observation per embedding row, in order (acting): no per-observation copy
-            hd, tmask, bmask = emb.h, emb.time_mask, emb.block_mask
-        else:
-            hd = emb.h[demo_index]  # (B, T, N, D) per observation
-            tmask = emb.time_mask[demo_index]  # (B, T)
-            bmask = emb.block_mask[demo_index]  # (B, N)
-        B, T, N, _ = hd.shape
+        emb, P = self._groups(emb, demo_index)
+        hd = emb.h  # (Bd, T, N, D)
+        Bd, T, N, _ = hd.shape
+        B = Bd * P  # observations
         block = obs.blocks  # (B, N, 3)
         robot = obs.robot[:, None, :].expand(B, N, obs.robot.shape[-1])  # (B, N, 2)
-        elem_mask = (tmask[:, :, None] & bmask[:, None, :]).reshape(B, T * N)  # (B, T*N)
+        bmask = emb.block_mask.repeat_interleave(P, 0) if P > 1 else emb.block_mask  # (B, N)
+        elem_mask = (emb.time_mask[:, :, None] & emb.block_mask[:, None, :]).reshape(Bd, T * N)
         out = hd.new_zeros(B, N, D)  # (B, N, D) LSTM output
         state = (out, hd.new_zeros(B, N, D))  # 2 x (B, N, D)
         maps: dict[str, Tensor] = {}
         for s in range(self.L):
             x = out if s == 0 else F.relu(out)  # (B, N, D)
             # temporal attention: every block reads the same demonstration steps
-            q = _heads(self.temporal_query[s](x, mask=bmask), H, D)  # (B, N, H, D)
-            w = self.temporal_attention(s, q, hd, elem_mask)  # (B, H, T)
-            temp = torch.einsum("bht,btnd->bnhd", w, hd)  # (B, N, H, D) block i reads block i
-            temp = temp.reshape(B, N, H * D)  # (B, N, H*D)
+            if s == 0 and _IMPL["fused"]:
+                w, temp = emb.first_read if emb.first_read is not None else self.first_read(emb)
+                w = w.expand(Bd, P, H, T)  # (Bd, P, H, T)
+                temp = temp.expand(Bd, P, N, H * D).reshape(B, N, H * D)  # (B, N, H*D)
+            else:
+                q = _heads(self.temporal_query[s](x, mask=bmask), H, D)  # (B, N, H, D)
+                w = self.temporal_attention(s, q.view(Bd, P, N, H, D), hd, elem_mask)
+                temp = self.temporal_read(w, hd).view(B, N, H * D)  # (B, N, H*D)
             # spatial attention: each block attends over the current blocks
             x = torch.cat([x, temp], -1)  # (B, N, D + H*D)
             ctx = self.spatial_context[s](x, mask=bmask)  # (B, N, D)
@@ -625,12 +787,18 @@ class ContextNetwork(nn.Module):
                 )  # (B, N, H, 3+H*D), (B, N, H, N)
             inp = torch.cat([robot, block, spatial.flatten(-2), temp], -1)  # (B, N, 5+H(HD+3)+HD)
             out, state = self.cells[s](inp, state, mask=bmask)  # (B, N, D)
-            maps[f"temporal/{s}"] = w.detach()
+            maps[f"temporal/{s}"] = w.detach().reshape(B, H, T)
             maps[f"spatial/{s}"] = sw.detach()
-        q = self.final_query.unsqueeze(0).expand(B, 2, H, D)  # (B, 2, H, D) fixed learned queries
-        r, fw = self.final_attn(
-            q, out[:, None], block[:, None], bmask[:, None]
-        )  # (B, 2, H, 3), (B, 2, H, N)
+        if self.separate or not _IMPL["fused"]:
+            q = self.final_query.unsqueeze(0).expand(B, 2, H, D)  # (B, 2, H, D) learned queries
+            r, fw = self.final_attn(
+                q, out[:, None], block[:, None], bmask[:, None]
+            )  # (B, 2, H, 3), (B, 2, H, N)
+        else:  # the 2 fixed learned queries, each shared by the H heads
+            r, fw = _shared_query_attention(
+                self.final_attn, self.final_query[:, 0], out[:, None], block[:, None],
+                bmask[:, None],
+            )  # (B, 2, H, 3), (B, 2, H, N)
         maps["final"] = fw.detach()
         return torch.cat([obs.robot, r.flatten(1)], -1), maps  # (B, 2 + 6H)
 
@@ -664,15 +832,10 @@ class StackingPolicyNet(nn.Module):
         self.context_net = ContextNetwork(cfg)
         A = cfg.action_dim
         if cfg.action_head == "discrete":
+            self.grid = ActionGrid.of(cfg)
             nb = max(cfg.bins)
-            centers = torch.zeros(A, nb)  # (A, max_bins)
-            flat = []
-            for a, (n, lo, hi) in enumerate(
-                zip(cfg.bins, cfg.action_low, cfg.action_high, strict=True)
-            ):
-                centers[a, :n] = lo + (hi - lo) * torch.arange(n) / (n - 1)  # exact 0 when odd
-                flat += [a * nb + j for j in range(n)]
-            self.register_buffer("bin_centers", centers, persistent=False)
+            flat = [a * nb + j for a, n in enumerate(cfg.bins) for j in range(n)]
+            self.register_buffer("bin_centers", self.grid.centers(), persistent=False)  # (A, nb)
             self.register_buffer("bin_slots", torch.tensor(flat), persistent=False)  # (sum bins,)
             d_out = sum(cfg.bins)
         else:
@@ -781,13 +944,9 @@ class StackingPolicyNet(nn.Module):
         return logits.view(B, A, nb)  # (B_obs, A, max_bins)
 
     def action_to_bins(self, actions: Tensor) -> Tensor:
-        """Continuous actions (B, A) -> index of the nearest bin per dimension (B, A) long."""
-        cfg = self.config
-        lo = actions.new_tensor(cfg.action_low)  # (A,)
-        hi = actions.new_tensor(cfg.action_high)  # (A,)
-        n = actions.new_tensor(cfg.bins)  # (A,)
-        idx = torch.round((actions - lo) / (hi - lo) * (n - 1))  # (B, A)
-        return torch.minimum(idx.clamp(min=0), n - 1).long()  # (B, A)
+        """Continuous actions (B, A) -> index of the nearest bin per dimension (B, A) long
+        (:meth:`ActionGrid.to_bins`)."""
+        return self.grid.to_bins(actions)
 
     def loss(self, output: Tensor, target: Tensor, last_grip: Tensor | None = None) -> Tensor:
         """Mean over the batch of the per-dimension losses summed over dimensions:
@@ -886,6 +1045,7 @@ class StackingPolicyNet(nn.Module):
 
 
 __all__ = [
+    "ActionGrid",
     "ContextNetwork",
     "DemoBatch",
     "DemoEmbedding",
@@ -899,6 +1059,7 @@ __all__ = [
     "WNLSTMCell",
     "downsample",
     "final_state",
+    "head_representation",
     "select_frames",
     "snapshot",
     "stage_end_frames",

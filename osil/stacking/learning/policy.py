@@ -121,7 +121,7 @@ class PairSampler(PairedSampler):
         batch_tasks: int,
         pairs_per_demo: int,
         extra: Mapping[str, Sequence[StoredDemo]] | None = None,
-        step_extras: Sequence[str] = (TARGET_KEY, "actions_discrete"),
+        step_extras: Sequence[str] = (TARGET_KEY,),
         grouping: str = "none",
     ):
         if grouping not in GROUPINGS:
@@ -274,6 +274,9 @@ class LearnedPolicy:
                          else copy.deepcopy(net).to(act_dtype).eval())
         self.embedding = network.DemoEmbedding(e.h.to(act_dtype), e.time_mask, e.block_mask,
                                                e.copies)
+        # the context network's step-0 read depends on the embedding alone: once per episode
+        with torch.no_grad():
+            self.embedding.first_read = self.acting_net.context_net.first_read(self.embedding)
         self.num_blocks = self.embedding.h.shape[2]
         e = self.embedding
         # per embedding row: 1 + the last real frame / block (what a slot's pass must keep)
@@ -295,8 +298,7 @@ class LearnedPolicy:
         rows = (torch.arange(e.copies, device=self.device)[:, None] * len(self)
                 + di[None, :]).reshape(-1)  # (K*n,) the embedding rows these slots read
         t, nb = int(self._frames[rows].max()), int(self._blocks[rows].max())
-        emb = network.DemoEmbedding(e.h[:, :t, :nb], e.time_mask[:, :t], e.block_mask[:, :nb],
-                              e.copies)  # (K*B, t, nb, D) views: only what these slots use
+        emb = e.crop(t, nb)  # (K*B, t, nb, D) views: only what these slots use
         too_many = [i for i, o in enumerate(observations) if len(o[BLOCK_KEY]) > nb]
         if too_many:
             i = too_many[0]

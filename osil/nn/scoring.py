@@ -1,0 +1,144 @@
+"""The additive attention's scoring, ``v_h . tanh(q + c)``, fused into one autograd node.
+
+The paper's soft attention (section 4.1, :mod:`osil.nn.attention`) scores element ``j`` for
+query ``q`` as ``v^T tanh(q + c_j)``. Written with torch ops, that is a broadcast add, a tanh and
+a matrix product with ``v`` (``(rows, D) @ (D, H)``, ``H`` = heads), and autograd then keeps
+the tanh's output, runs ``tanh_backward`` and computes ``grad @ v``: a matrix product whose
+inner dimension is ``H`` (= 2), which the CPU's BLAS runs far below its rate. The stacking
+network spends most of its time there (``docs/performance.md``).
+
+:func:`additive_logits` computes the same function from ``tanh(x) = 2 sigmoid(2x) - 1``, since
+torch's CPU ``sigmoid`` runs 2.3-3.6x faster than its ``tanh``:
+
+* forward: ``s = sigmoid(2q + 2c)`` (one pass over the broadcast shape, then one in place),
+  then
+  ``logits = (2v) s - sum(v)`` as one ``addmm`` into a head-major buffer;
+* backward, written out: ``grad_pre = sigmoid'(.) (grad @ 4v)`` with ``grad @ 4v`` as ``H``
+  broadcast multiply-adds, reduced to ``q``'s and ``c``'s own shapes (the broadcast's
+  backward), and ``grad_v = 2 grad^T (s - 1/2)`` as one product over all rows.
+
+The values are those of ``torch.tanh(q + c) @ v.T`` up to float32 rounding: ``2 sigmoid(2x) - 1``
+is within ~2e-7 of ``tanh(x)`` (torch's ``tanh`` within 3e-8), so logits and gradients agree to
+~1e-6 relative (``tests/test_scoring.py``). ``fused=False`` gives the plain torch composition
+(``torch.tanh`` and autograd), kept as the reference the tests and
+``benchmarks/stacking_policy.py`` compare against.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+
+import torch
+from torch import Tensor
+
+# Below this many elements of the broadcast shape the plain composition is faster: its three ops
+# cost less per call than the fused node's dozen (~0.3 ms more per call at a few hundred elements)
+_FUSED_MIN_ELEMENTS = 1 << 15
+
+
+def _broadcast_numel(q: Tensor, c: Tensor) -> int:
+    """Elements of the broadcast of ``q`` and ``c`` (without ``torch.broadcast_shapes``)."""
+    n, a, b = 1, q.shape, c.shape
+    for i in range(1, max(len(a), len(b)) + 1):
+        n *= max(a[-i] if i <= len(a) else 1, b[-i] if i <= len(b) else 1)
+    return n
+
+
+# Scratch memory reused from call to call for the values that die inside one call: writing a
+# few MB into memory that was just used is cheaper than into a fresh allocation (measured 16%
+# of the acting time of the `small` network with its 10-copy ensemble). One per thread.
+_SCRATCH = threading.local()
+
+
+def _scratch(shape: torch.Size, like: Tensor) -> Tensor:
+    """A tensor of ``shape`` on this thread's scratch memory for ``like``'s dtype and device;
+    valid until the next call for the same dtype and device."""
+    n = math.prod(shape)
+    key = (like.dtype, like.device)
+    pool = _SCRATCH.__dict__.setdefault("pool", {})
+    buf = pool.get(key)
+    if buf is None or buf.numel() < n:
+        buf = pool[key] = torch.empty(n, dtype=like.dtype, device=like.device)
+    return buf[:n].view(shape)
+
+
+def _sigmoid_of_sum(q: Tensor, c: Tensor, scratch: bool = False) -> Tensor:
+    """``sigmoid(2q + 2c)`` over the broadcast shape ``(..., D)`` (doubling is exact); in
+    scratch memory when ``scratch`` (the caller uses it before the next call)."""
+    small, large = (q, c) if q.numel() <= c.numel() else (c, q)
+    if not scratch:
+        return torch.add(small * 2.0, large, alpha=2.0).sigmoid_()  # (..., D)
+    out = _scratch(torch.broadcast_shapes(q.shape, c.shape), large)  # (..., D)
+    return torch.add(small * 2.0, large, alpha=2.0, out=out).sigmoid_()
+
+
+def _logits(s: Tensor, v: Tensor) -> Tensor:
+    """``(2v) s - sum(v)`` = ``tanh(.) @ v.T``: ``s (..., D)`` -> ``(..., H)`` (head-major memory:
+    ``(H, R)`` transposed, so a caller's ``transpose(-1, -2)`` is contiguous per head)."""
+    out = torch.addmm(v.sum(1, keepdim=True), v, s.view(-1, s.shape[-1]).t(), beta=-1.0,
+                      alpha=2.0)  # (H, R)
+    return out.t().view(*s.shape[:-1], v.shape[0])  # (..., H)
+
+
+class _AdditiveLogits(torch.autograd.Function):
+    """``tanh(q + c) @ v.T`` with broadcasting ``q``/``c`` (see :func:`additive_logits`)."""
+
+    @staticmethod
+    def forward(ctx, q: Tensor, c: Tensor, v: Tensor) -> Tensor:
+        s = _sigmoid_of_sum(q, c)  # (..., D)
+        ctx.save_for_backward(s, v)
+        ctx.shapes = (q.shape, c.shape)
+        return _logits(s, v)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        s, v = ctx.saved_tensors  # (..., D), (H, D)
+        q_shape, c_shape = ctx.shapes
+        H = v.shape[0]
+        g = grad.reshape(-1, H)  # (R, H)
+        s2 = s.view(-1, s.shape[-1])  # (R, D)
+        gv = None
+        if ctx.needs_input_grad[2]:  # 2 g^T (s - 1/2) = g^T tanh(.), without the cancellation
+            half = torch.sub(s2, 0.5, out=_scratch(s2.shape, s2))  # (R, D) of 2 g^T s - sum(g)
+            gv = torch.mm(g.t(), half).mul_(2.0)  # (H, D)
+        v4 = v * 4.0  # (H, D)
+        # grad @ 4v as H multiply-adds (a K = H product is slow); in scratch memory unless a
+        # gradient below would be a view of it (an input of the full shape: no reduction)
+        full = s.shape
+        if q_shape != full and c_shape != full:
+            gy = torch.mul(g[:, 0:1], v4[0], out=_scratch(s2.shape, s2))  # (R, D)
+        else:
+            gy = g[:, 0:1] * v4[0]  # (R, D)
+        for h in range(1, H):
+            gy.addcmul_(g[:, h : h + 1], v4[h])
+        gpre = torch.ops.aten.sigmoid_backward.grad_input(gy, s2, grad_input=gy)  # in place
+        gpre = gpre.view(s.shape)  # (..., D) d/d(q + c)
+        gq = gc = None
+        if ctx.needs_input_grad[0]:
+            gq = gpre.sum_to_size(q_shape)  # the broadcast's backward
+        if ctx.needs_input_grad[1]:
+            gc = gpre.sum_to_size(c_shape)
+        return gq, gc, gv
+
+
+def fast_tanh(x: Tensor) -> Tensor:
+    """``tanh(x)`` as ``2 sigmoid(2x) - 1`` (differentiable; within ~2e-7 of ``torch.tanh``)."""
+    return torch.sigmoid(x * 2.0) * 2.0 - 1.0
+
+
+def additive_logits(q: Tensor, c: Tensor, v: Tensor, fused: bool = True) -> Tensor:
+    """Attention logits ``tanh(q + c) @ v.T``: ``q`` and ``c`` broadcastable to ``(..., D)``,
+    ``v (H, D)`` one scoring vector per head -> ``(..., H)``.
+
+    ``fused=False``: the reference, ``torch.tanh(q + c) @ v.t()`` under plain autograd (also
+    what runs below ``_FUSED_MIN_ELEMENTS``, where per-op overhead dominates).
+    """
+    if not fused or _broadcast_numel(q, c) < _FUSED_MIN_ELEMENTS:
+        return torch.tanh(q + c) @ v.t()  # (..., H)
+    if torch.is_grad_enabled() and (q.requires_grad or c.requires_grad or v.requires_grad):
+        return _AdditiveLogits.apply(q, c, v)
+    return _logits(_sigmoid_of_sum(q, c, scratch=True), v)  # nothing to differentiate
+
+
+__all__ = ["additive_logits", "fast_tanh"]
