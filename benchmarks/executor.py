@@ -37,7 +37,7 @@ def main() -> None:
         env = load(layout, seed=0)
         rng = np.random.default_rng(0)
         ep = run_episode(env, ScriptedPolicy.for_env(env, noise_std=0.0, rng=rng), rng)
-        demos[layout.replace(" ", "_")] = [episode_to_demo(ep, (21, 21, 21, 2), {"seed": 0})]
+        demos[layout.replace(" ", "_")] = [episode_to_demo(ep, {"seed": 0})]
     eps = EV.make_episodes(demos, args.episodes // len(demos), seed=0)
     spec = EV.ScriptedSpec(0.1)
 

@@ -108,7 +108,7 @@ def mixed_length_demos(per_layout: int, layouts_per_stage: int = 2) -> dict:
             while len(demos) < per_layout:
                 ep = run_episode(env, policy, rng)
                 if ep["success"]:  # the labels' values do not change the speed
-                    demos.append(episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"]))
+                    demos.append(episode_to_demo(ep, {}, clean=ep["actions"]))
             out[task_name(lay)] = demos
     return out
 
@@ -168,7 +168,7 @@ def scripted_demos(layout: str, n: int):
     for s in range(n):
         env = load(layout, seed=s)
         ep = run_episode(env, ScriptedPolicy.for_env(env))
-        out.append(episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"]))
+        out.append(episode_to_demo(ep, {}, clean=ep["actions"]))
     return out
 
 

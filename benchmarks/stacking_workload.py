@@ -70,7 +70,7 @@ def _noisy_demos(layout, noise_std: float, n: int):
         ep = run_episode(env, policy, rng)
         steps += len(ep["actions"])
         if ep["success"]:
-            demos.append(episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"]))
+            demos.append(episode_to_demo(ep, {}, clean=ep["actions"]))
     return demos, attempts, (time.perf_counter() - tic) / steps
 
 

@@ -62,8 +62,7 @@ def synthetic_demos(per_task: int, max_stages: int = 7, layouts_per_stage: int =
                     obs={"block_rel": rel,
                          "gripper_state": rng.normal(0, 1, (T + 1, 2)).astype(np.float32)},
                     actions=clean,
-                    extras={"actions_clean": clean, "actions_discrete": np.zeros((T, 4), np.int16),
-                            "stage_ends": ends}))
+                    extras={"actions_clean": clean, "stage_ends": ends}))
             out[task_name(lay)] = demos
     return out
 

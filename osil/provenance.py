@@ -154,6 +154,8 @@ UNKEYED: dict[str, str] = {
     "osil.stacking.learning.shipped": "loads committed policies after checking their run key "
                                       "(the key they were trained under) and writes them",
     "osil.stacking.learning.train": "the command line of training.train_method (keyed)",
+    "osil.stacking.learning.ceiling": "the demonstrator through a head's representation, "
+                                      "measured afresh by its test; never cached",
     "osil.stacking.reports.tables": "table formatting; never cached",
     "osil.stacking.reports.plots": "plotting; never cached",
     "osil.stacking.reports.failures": "plotting of the outcome classes; never cached",

@@ -31,14 +31,15 @@ def test_bad_scale_field_and_landmarks():
 
 def test_paper_stacking_preset_takes_none_of_smalls_budget_choices():
     """`paper` keeps the paper's recipe (the dataclass defaults) where `small` trades it for
-    budget: temporal dropout 0.95 over the whole demonstration, uniformly drawn batches, the
-    last iterate (no weight averaging)."""
+    budget: temporal dropout 0.95, uniformly drawn batches, the last iterate (no weight
+    averaging); neither caps the frames per stage (the cap reads stage ends)."""
     from osil.stacking.config import StackingConfig
 
     paper, small, default = (load_config("stacking", "paper"), load_config("stacking", "small"),
                              StackingConfig())
-    for name in ("dropout_p", "ema_decay", "max_frames_per_stage", "batch_grouping"):
+    for name in ("dropout_p", "ema_decay", "batch_grouping"):
         assert getattr(paper, name) == getattr(default, name) != getattr(small, name), name
+    assert paper.max_frames_per_stage == small.max_frames_per_stage == 0
 
 
 def test_env_switch_shrinks_a_run(monkeypatch):

@@ -74,11 +74,6 @@ BAD = [
     ("stacking_data", "demos_per_task", 1, V),
     ("stacking_data", "test_demos_per_task", 0, V),
     ("stacking_data", "noise_std", -0.1, V),
-    ("stacking_data", "bins", (21, 21), V),
-    ("stacking_data", "bins", (21, 21, 21, 2, 2), V),
-    ("stacking_data", "bins", (21, 21, 21, 1), V),
-    ("stacking_data", "bins", (21, 21, 21, 2.0), T),
-    ("stacking_data", "bins", 21, T),
     ("stacking_data", "demos_per_shard", 0, V),
     ("stacking_data", "max_attempts_per_demo", 0, V),
     ("stacking_data", "workers", "2", T),
@@ -221,8 +216,9 @@ def test_valid_overrides_still_work_and_are_normalised():
     assert p.landmarks == (3, 10) and p.architectures == ("final_state_attention",)
     assert p.noise_std == 0.0 and p.demos_per_task == 2 and p.seed == 2**32 - 1
     d = load_config("stacking_data", "ci", layouts_per_stage=0, demos_per_task=2,
-                    bins=(3, 3, 3, 2), workers=np.int8(1))
-    assert d.layouts_per_stage == 0 and d.bins == (3, 3, 3, 2) and type(d.workers) is int
+                    noise_std=np.float32(0.25), workers=np.int8(1))
+    assert d.layouts_per_stage == 0 and d.noise_std == 0.25 and type(d.workers) is int
+    assert type(d.noise_std) is float
 
 
 def test_default_architectures_are_every_architecture():

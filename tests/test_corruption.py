@@ -48,8 +48,7 @@ def _demos(rng):
             obs={"block_rel": rng.normal(size=(T + 1, blocks, 3)).astype(np.float32),
                  "gripper_state": rng.normal(size=(T + 1, 2)).astype(np.float32)},
             actions=rng.normal(size=(T, 4)).astype(np.float32),
-            extras={"actions_discrete": rng.integers(0, 21, size=(T, 4)).astype(np.int16),
-                    "stage_ends": np.arange(stages, dtype=np.int32) * 7},
+            extras={"stage_ends": np.arange(stages, dtype=np.int32) * 7},
             attrs={"seed": 100 + k, "layout": "ab c", "success": True, "noise_std": 0.1,
                    "attempts": k + 1},
         )
@@ -329,7 +328,7 @@ def test_changed_attributes_and_values_are_refused(tmp_path):
         "checksum removed": lambda h: h["data/ab"].attrs.__delitem__(CHECKSUM_ATTR),
         "value": _replace_array("data/ab/demo_0/actions",
                                 np.full((24, 4), 1e30, np.float32)),
-        "dtype": _replace_array("data/ab/demo_0/actions_discrete", np.zeros((24, 4), np.int32)),
+        "dtype": _replace_array("data/ab/demo_0/stage_ends", np.zeros((1,), np.int64)),
         "empty stage_ends filled": _replace_array("data/ab_cd/demo_0/stage_ends",
                                                   np.array([3], np.int32)),
         "added array": _replace_array("data/ab/demo_0/actions_clean", np.zeros((24, 4))),

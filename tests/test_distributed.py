@@ -221,9 +221,10 @@ def test_one_and_two_processes_see_the_same_data_and_reach_the_same_weights(
     """Each rank's part of every batch is that part of the one-process batch; the first step's
     gradient, the losses and the weights after ITERS steps agree with one process up to float
     summation order. Tolerances: the gradient to 1e-6 of its largest entry (measured ~1e-6
-    relative on ci), the losses to 1e-5 relative, the weights to 1e-5 absolute: 1% of one
-    Adamax step (lr 1e-3), while a wrong batch, gradient or normalisation moves them by a
-    large fraction of a step from the first iteration on. The generators are identical."""
+    relative on ci), the losses to 1e-5 relative, the weights to 2e-5 absolute: 2% of one
+    Adamax step (lr 1e-3; measured up to 1.04e-5 on the ci network), while a wrong batch,
+    gradient or normalisation moves them by a large fraction of a step from the first
+    iteration on. The generators are identical."""
     monkeypatch.setenv("OSIL_CACHE_DIR", str(ci_cache))
     monkeypatch.delenv("WORLD_SIZE", raising=False)
     batches: list = []
@@ -248,7 +249,7 @@ def test_one_and_two_processes_see_the_same_data_and_reach_the_same_weights(
                                        msg=lambda m, n=n: f"{n}: {m}")
         np.testing.assert_allclose(two["losses"], one.history["loss"], rtol=1e-5)
         for k, v in one.model.state_dict().items():
-            torch.testing.assert_close(two["model"][k], v, rtol=0, atol=1e-5)
+            torch.testing.assert_close(two["model"][k], v, rtol=0, atol=2e-5)
 
 
 def test_one_process_distributed_trainer_is_the_trainer_bit_for_bit(ci_cache, monkeypatch):

@@ -246,7 +246,7 @@ def _trained_spec():
             env = load(layout, seed=seed)
             rng = np.random.default_rng(seed)
             ep = run_episode(env, ScriptedPolicy.for_env(env, noise_std=0.0, rng=rng), rng)
-            out.append(D.episode_to_demo(ep, (21, 21, 21, 2), {"seed": seed},
+            out.append(D.episode_to_demo(ep, {"seed": seed},
                                          clean=ep["actions"]))
         return out
 

@@ -37,7 +37,6 @@ def _stored(rng, n_blocks: int, stages: int, steps_per_stage: int = 6) -> Stored
          "gripper_state": rng.normal(size=(T, 2)).astype(np.float32)},
         rng.uniform(-1, 1, (T - 1, 4)).astype(np.float32),
         {"actions_clean": rng.uniform(-1, 1, (T - 1, 4)).astype(np.float32),
-         "actions_discrete": np.zeros((T - 1, 4), np.int16),
          "stage_ends": np.arange(1, stages + 1, dtype=np.int32) * steps_per_stage},
         {})
 
@@ -185,11 +184,11 @@ def test_acting_with_a_cap_embeds_each_demonstration_by_its_own_stages():
     assert emb.time_mask.sum(1).tolist() == [6] * 4  # 2 frames x 3 stages, every copy
 
 
-def test_small_trains_on_every_stage_count_with_the_levers_on():
+def test_small_trains_on_every_stage_count_with_length_grouped_batches():
     cfg = load_config("stacking", "small")
     data = load_config("stacking_data", "small")
     assert cfg.max_stages is None and data.train_max_stages == 7 and data.test_max_stages == 8
-    assert cfg.batch_grouping == "stages" and cfg.max_frames_per_stage > 0
+    assert cfg.batch_grouping == "stages"  # the per-stage frame cap reads stage ends: off
     # the paper's choices stay available: paper scale uses neither lever
     paper = load_config("stacking", "paper")
     assert paper.batch_grouping == "none" and paper.max_frames_per_stage == 0
@@ -347,8 +346,7 @@ def test_collection_labels_each_state_once_with_the_labels_of_deciding_it_afresh
     from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
     from osil.stacking.world.task import load
 
-    shard = {"layout": "ab cd", "seed": 3, "noise_std": 0.1, "count": 2, "max_attempts": 8,
-             "bins": (21, 21, 21, 2)}
+    shard = {"layout": "ab cd", "seed": 3, "noise_std": 0.1, "count": 2, "max_attempts": 8}
     demos = collect_shard(shard)["ab_cd"]
     env = load("ab cd", seed=0)
     policy = ScriptedPolicy.for_env(env)  # noise-free: act() is what labels a state
@@ -424,3 +422,20 @@ def test_the_budget_curves_are_the_same_trained_in_worker_processes(monkeypatch,
         h = [c for c in h1[k].columns if "seconds" in c or c == "time"]
         pd.testing.assert_frame_equal(h1[k].drop(columns=h), h2[k].drop(columns=h))
     EX.close_worker_pools()
+
+
+@pytest.mark.parametrize("scale", ["ci", "small", "paper"])
+def test_the_presets_full_demonstration_policies_never_read_stage_ends(scale):
+    # the paper gives the segmentation to Snapshot alone: BC and DAGGER (the tables'
+    # full-demonstration rows) must draw the same frames whatever the stored stage ends say
+    from osil.stacking.learning.runs import Run
+
+    cfg = load_config("stacking", scale)
+    blocks = torch.randn(2, 60, 4, 3, generator=torch.Generator().manual_seed(0))
+    demo = DemoBatch(blocks, torch.zeros(2, 60, 2))
+    for method in ("bc", "dagger"):
+        net = StackingPolicyNet(Run.of(cfg).net_config(method))
+        seen = [net.prepare_demo(demo, torch.Generator().manual_seed(1), copies=2,
+                                 stage_ends=ends).blocks
+                for ends in ([[9, 59], [30, 59]], [[50, 59], [2, 59]], None)]
+        assert all(torch.equal(seen[0], s) for s in seen[1:]), (scale, method)

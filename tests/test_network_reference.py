@@ -63,7 +63,6 @@ def _demos(seed: int = 0) -> dict[str, list[StoredDemo]]:
                      "gripper_state": rng.uniform(-1, 1, size=(T + 1, 2)).astype(np.float32)},
                 actions=rng.uniform(-1, 1, size=(T, 4)).astype(np.float32),
                 extras={"actions_clean": rng.uniform(-1, 1, size=(T, 4)).astype(np.float32),
-                        "actions_discrete": rng.integers(0, 11, size=(T, 4)).astype(np.int64),
                         "stage_ends": np.append(ends, T).astype(np.int64)},
                 attrs={}))
         out[f"task{t}"] = demos

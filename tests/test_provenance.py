@@ -298,7 +298,7 @@ def _layout_demos(layout: str, n: int) -> list:
         env = load(layout, seed=seed)
         rng = np.random.default_rng(seed)
         ep = run_episode(env, ScriptedPolicy.for_env(env, noise_std=0.0, rng=rng), rng)
-        out.append(D.episode_to_demo(ep, (21, 21, 21, 2), {"seed": seed}, clean=ep["actions"]))
+        out.append(D.episode_to_demo(ep, {"seed": seed}, clean=ep["actions"]))
     return out
 
 

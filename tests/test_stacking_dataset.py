@@ -35,7 +35,7 @@ def test_collected_demonstrations_and_resume(cfg, monkeypatch, tmp_path):
             assert d.obs["block_rel"].shape == (T + 1, layout.num_blocks, 3)
             assert d.obs["gripper_state"].shape == (T + 1, 2)
             assert d.actions.shape == (T, 4) and d.extras["actions_clean"].shape == (T, 4)
-            assert d.extras["actions_discrete"].dtype == np.int16
+            assert set(d.extras) == {"actions_clean", "stage_ends"}
             assert len(d.extras["stage_ends"]) == layout.num_stages
             assert d.extras["stage_ends"][-1] <= T and d.attrs["success"]
             # the relative observation is the absolute one minus the gripper's

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import osil.stacking  # noqa: F401  (sets MUJOCO_GL before dm_control is imported)
-from osil.stacking.world import actions, entities, render
+from osil.stacking.world import entities, render
 from osil.stacking.world import task as task_lib
 from osil.stacking.world.layouts import LayoutError
 
@@ -162,31 +162,6 @@ def test_tall_tower_start_stage_is_stable():
         env.step(np.array([0.0, 0.0, 0.0, 1.0]))
     assert env.task.stages_completed() == 7
     assert np.all(env.task.block_speeds() < 0.02)
-
-
-def test_discretisation_round_trip():
-    rng = np.random.default_rng(0)
-    bins = (21, 11, 5, 2)
-    a = rng.uniform(-1.2, 1.2, size=(1000, 4))
-    idx = actions.discretise(a, bins)
-    assert idx.dtype.kind == "i" and idx.shape == a.shape
-    assert np.all(idx >= 0) and np.all(idx < np.array(bins))
-    back = actions.undiscretise(idx, bins)
-    assert back.dtype == np.float32
-    width = 2.0 / np.array(bins)
-    assert np.all(np.abs(back - np.clip(a, -1, 1)) <= width / 2 + 1e-6)
-    np.testing.assert_array_equal(actions.discretise(back, bins), idx)  # centres map back
-    # every index round-trips exactly
-    for d, b in enumerate(bins):
-        i = np.zeros((b, 4), dtype=np.int64)
-        i[:, d] = np.arange(b)
-        np.testing.assert_array_equal(actions.discretise(actions.undiscretise(i, bins), bins), i)
-    np.testing.assert_allclose(actions.bin_centres(21)[10], 0.0, atol=1e-7)  # odd: 0 exact
-    assert actions.discretise(np.ones((1, 4)), bins).tolist() == [[20, 10, 4, 1]]
-    assert actions.discretise(-np.ones((1, 4)), bins).tolist() == [[0, 0, 0, 0]]
-    assert actions.discretise(np.zeros(4), 3).tolist() == [1, 1, 1, 1]
-    with pytest.raises(ValueError):
-        actions.undiscretise(np.array([0, 0, 0, 2]), bins)
 
 
 @pytest.mark.skipif(not render.gl_available(), reason=render.gl_unavailable_reason())

@@ -173,7 +173,7 @@ def test_module_shapes_mixed_lengths_and_block_counts():
     Tk = [math.ceil(L * 0.05) for L in LENGTHS]  # 3, 2, 3
     assert emb.h.shape == (3, max(Tk), 5, 64) and emb.time_mask.sum(1).tolist() == Tk
     out = net(emb, obs, DEMO_INDEX)
-    assert out.shape == (7, 4, 11)
+    assert out.shape == (7, 4, max(net.config.bins))
     assert bool((out[:, 3, 2:] == -1e9).all())  # the grip dimension has 2 bins
     maps = net.attention_maps()
     H = 2
@@ -498,7 +498,7 @@ def test_both_heads_overfit_a_tiny_problem(head):
 
 
 def test_discrete_loss_matches_binned_cross_entropy():
-    net = make_net()
+    net = make_net(bins=(11, 11, 11, 2))
     logits = torch.randn(5, 4, 11, generator=gen(0))
     logits[:, 3, 2:] = -1e9
     target = torch.tensor([[-1.0, 0.0, 0.19, 1.0]] * 5)

@@ -42,7 +42,6 @@ def fake_demo(rng, n_blocks=3, T=20, target=0) -> StoredDemo:
         obs={"block_rel": rel, "gripper_state": grip},
         actions=clean.astype(np.float32),
         extras={"actions_clean": clean.astype(np.float32),
-                "actions_discrete": np.zeros((T, 4), np.int16),
                 "stage_ends": np.array([T // 2, T], np.int32)},
     )
 
@@ -201,7 +200,7 @@ def layout_demo(layout="ab c", seed=0):
 
     env = load(layout, seed=seed)
     ep = run_episode(env, ScriptedPolicy.for_env(env))
-    return episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"])
+    return episode_to_demo(ep, {}, clean=ep["actions"])
 
 
 @pytest.fixture(scope="module")
@@ -261,7 +260,7 @@ def test_stagewise_starts_at_a_stage_and_runs_one(real_demos):
 
 
 def test_dagger_aggregates_labelled_states(real_demos):
-    from osil.stacking.world.demonstrator import LABELLER_PARAMS, ScriptedPolicy
+    from osil.stacking.world.demonstrator import LABEL_PARAMS, ScriptedPolicy
     from osil.stacking.world.task import load
 
     net = net_for(real_demos)
@@ -270,7 +269,9 @@ def test_dagger_aggregates_labelled_states(real_demos):
     T = roll.num_steps  # distinct states only
     assert 0 < T <= rows[0]["steps"] == roll.attrs["steps_visited"]
     assert roll.obs["block_rel"].shape[0] == T + 1 and len(roll.extras["actions_clean"]) == T
-    labeller = ScriptedPolicy.for_env(load("ab c", seed=0), params=LABELLER_PARAMS)
+    # one label rule: DAgger labels with the collection demonstrator's own parameters
+    labeller = ScriptedPolicy.for_env(load("ab c", seed=0))
+    assert labeller.params is LABEL_PARAMS
     for t in (0, T // 2, T - 1):
         obs = {k: v[t] for k, v in roll.obs.items()}
         np.testing.assert_allclose(roll.extras["actions_clean"][t], labeller.act(obs))
@@ -285,18 +286,20 @@ def test_dagger_aggregates_labelled_states(real_demos):
 
 
 @pytest.mark.slow
-def test_the_dagger_labeller_stacks_and_its_motion_label_is_continuous():
-    from osil.stacking.world.demonstrator import LABELLER_PARAMS, ScriptedPolicy, run_episode
+def test_the_funnel_options_stack_and_make_the_motion_label_continuous():
+    from osil.stacking.world.demonstrator import DemoParams, ScriptedPolicy, run_episode
     from osil.stacking.world.task import load
 
+    funnel = DemoParams(funnel_slope=2.0, align_tol=0.012, grasp_tol_xy=0.01, place_tol=0.008,
+                        track_goal=True)  # the variant the methods page measures
     for seed in range(3):  # as a policy (with collection noise) it still stacks
         env = load("ab c", seed=seed)
-        pol = ScriptedPolicy.for_env(env, params=LABELLER_PARAMS, noise_std=0.1,
+        pol = ScriptedPolicy.for_env(env, params=funnel, noise_std=0.1,
                                      rng=np.random.default_rng(seed))
         assert run_episode(env, pol, np.random.default_rng(seed))["success"]
     env = load("ab c", seed=0)
     obs0 = {k: np.asarray(v) for k, v in env.reset().observation.items()}
-    demo, lab = ScriptedPolicy.for_env(env), ScriptedPolicy.for_env(env, params=LABELLER_PARAMS)
+    demo, lab = ScriptedPolicy.for_env(env), ScriptedPolicy.for_env(env, params=funnel)
     src = obs0["block_pos"][0]
 
     def at(dy, dz=0.008):  # gripper dy beside a's grasp point, fingers open
@@ -305,7 +308,7 @@ def test_the_dagger_labeller_stacks_and_its_motion_label_is_continuous():
         obs["block_rel"] = obs["block_pos"] - obs["gripper_pos"]
         return obs
 
-    # 1.5 cm beside, low: the demonstrator rises to the travel height; the labeller slides back
+    # 1.5 cm beside, low: the demonstrator rises to the travel height; the funnel slides back
     # while staying low (its cone allows 6 mm above the grasp point there)
     assert demo.phase(at(0.015)) == "rise" and demo.act(at(0.015))[2] > 0.5
     a = lab.act(at(0.015))
@@ -331,7 +334,7 @@ def test_rollouts_keep_each_distinct_state_once():
     row = {"trajectory": {"observations": obs, "actions": labels * 0.5, "labels": labels},
            "layout": "ab c", "outcome": "recoverable failure", "success": False, "seed": 1,
            "steps": T}
-    d = DG.rollout_to_demo(row, (21, 21, 21, 2))
+    d = DG.rollout_to_demo(row)
     assert d.num_steps == len(keep) and d.attrs["steps_visited"] == T
     np.testing.assert_allclose(d.extras["actions_clean"], labels[keep], rtol=1e-6)
     np.testing.assert_allclose(d.obs["block_rel"][:-1], obs["block_rel"][keep], rtol=1e-6)
@@ -570,8 +573,8 @@ def test_a_changed_labeller_or_beta_renames_the_dagger_rounds_but_keeps_the_bc_p
     other_beta = [Run.of(dataclasses.replace(cfg, dagger_beta=0.0)).checkpoint_path("dagger", r)
                   for r in (0, 1)]
     assert other_beta[0] == before[0] and other_beta[1] != before[1]
-    monkeypatch.setattr(demonstrator, "LABELLER_PARAMS",
-                        dataclasses.replace(demonstrator.LABELLER_PARAMS, align_tol=0.02))
+    monkeypatch.setattr(demonstrator, "LABEL_PARAMS",
+                        dataclasses.replace(demonstrator.LABEL_PARAMS, align_tol=0.02))
     after = [Run.of(cfg).checkpoint_path("dagger", r) for r in (0, 1)]
     assert after[0] == before[0] and after[1] != before[1]
 

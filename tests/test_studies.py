@@ -109,7 +109,7 @@ def layout_demo(layout: str, seed: int):
 
     env = load(layout, seed=seed)
     ep = run_episode(env, ScriptedPolicy.for_env(env))
-    return episode_to_demo(ep, (21, 21, 21, 2), {}, clean=ep["actions"])
+    return episode_to_demo(ep, {}, clean=ep["actions"])
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,8 @@ Layout (robomimic-like; schema version :data:`SCHEMA_VERSION`)::
         obs/<key>              (T + 1, ...) float32: the observation before each of the T actions,
                                plus the final observation after the last action
         actions                (T, A) float32: the (noisy) action actually applied
-        <extra>                (T, ...) or (S,) arrays a family adds, e.g. actions_discrete (T, A)
-                               int16, stage_ends (S,) int32 (stacking: index of the last frame of
+        <extra>                (T, ...) or (S,) arrays a family adds, e.g. actions_clean (T, A)
+                               float32, stage_ends (S,) int32 (stacking: index of the last frame of
                                each stage, for the Snapshot conditioning)
 
 Demonstrations are numbered ``demo_0 .. demo_{n-1}`` within a task, in collection order.

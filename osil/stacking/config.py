@@ -27,8 +27,8 @@ from osil.validate import check_choice, check_int
 def _bins(cfg) -> None:
     # Every dimension needs 2 bins: StackingNetConfig refuses fewer, and one bin (always the
     # centre 0) carries nothing. The grip may have more than 2: its command is binary (grip >= 0
-    # opens, osil.stacking.world.task) and both the stored bins (equal width over [-1, 1]) and the
-    # head's (the upper half opens) split any count >= 2 into close / open.
+    # opens, osil.stacking.world.task) and the head's grid (the upper half opens) splits any
+    # count >= 2 into close / open.
     from osil.stacking.world.actions import ACTION_DIM  # numpy only
 
     tuple_field(cfg, name="bins", check_item=lambda label, v: check_int(label, v, min=2),
@@ -60,9 +60,6 @@ class StackingDataConfig:
     layout cycles through them, each episode from its own initial state)."""
     noise_std: float = 0.1
     """Std of the Gaussian noise injected into the demonstrator's actions (in [-1, 1])."""
-    bins: tuple[int, ...] = (21, 21, 21, 2)
-    """Bins per action dimension of the stored discretised actions (dx, dy, dz, grip), each
-    >= 2."""
     demos_per_shard: int = 10
     """Demonstrations per collection job (the unit a killed collection resumes from)."""
     max_attempts_per_demo: int = 4
@@ -86,7 +83,6 @@ class StackingDataConfig:
         int_field(self, "demos_per_task", 2)  # the policies' paired sampler needs two per task
         int_field(self, "test_demos_per_task", 1)
         float_field(self, "noise_std", min=0.0)
-        _bins(self)
         for name in ("demos_per_shard", "max_attempts_per_demo", "workers",
                      "demonstrator_max_stages", "demonstrator_episodes"):
             int_field(self, name, 1)
@@ -137,18 +133,21 @@ class StackingConfig:
     hidden: tuple[int, ...] = (128, 128)
     """Manipulation network MLP widths (paper: not stated; 256 x 2 in the network default)."""
     action_head: str = "discrete"
-    """``discrete`` (cross-entropy over ``bins`` per dimension; ensembles average distributions;
-    the greedy action is the most likely bin) or ``continuous`` (l2 on the noise-free action;
-    ensembles average means). Default by measurement at ``small`` (full demonstration, 15k BC
+    """``discrete`` (cross-entropy over ``bins`` per dimension; ensembles average distributions; the
+    greedy action is the most likely bin) or ``continuous`` (l2 on the noise-free action; ensembles
+    average means). Default by measurement at ``small`` with 11 bins (full demonstration, 15k BC
     iterations; train 1 stage n = 200 / train 2 stages n = 400 / test 2 stages n = 120): without
-    weight averaging, BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2, DAGGER
-    after 2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%; with ``ema_decay = 0.999``
-    (the committed figures), BC 66.5 / 2.5 / 3.3% against 70.0 / 4.5 / 0.0%, DAGGER after 3
-    rounds 100 / 91.8 / 95.0% against 98.5 / 32.2 / 15.8% (99.0 / 46.0 / 37.5% in an earlier
-    run whose rollouts batched differently: the l2 DAGGER's spread). (l2 caught up only with
-    twice the BC budget and weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
-    bins: tuple[int, ...] = (11, 11, 11, 2)
-    """Bins per action dimension of the discrete head (dx, dy, dz, grip), each >= 2."""
+    weight averaging, BC 79.0 / 35.2 / 35.0% with CE against 75.5 / 6.0 / 9.2% with l2, DAGGER after
+    2 rounds 100 / 92.0 / 97.5% against 82.5 / 18.2 / 20.8%; with ``ema_decay = 0.999`` (the
+    committed figures), BC 66.5 / 2.5 / 3.3% against 70.0 / 4.5 / 0.0%, DAGGER after 3 rounds 100 /
+    91.8 / 95.0% against 98.5 / 32.2 / 15.8% (99.0 / 46.0 / 37.5% in an earlier run whose rollouts
+    batched differently: the l2 DAGGER's spread). (l2 caught up only with twice the BC budget and
+    weight averaging: 98.0 / 88.0 / 86.7% BC at 30k iterations.)"""
+    bins: tuple[int, ...] = (15, 15, 15, 2)
+    """Points per action dimension of the discrete head's grid (dx, dy, dz, grip), each >= 2,
+    evenly spaced over [-1, 1] with both ends (``network.ActionGrid``). 15 is the smallest grid
+    through which the scripted demonstrator still stacks at every stage count 1-8
+    (``tests/test_ceiling.py``; 11 stalls it, ``docs/methods.md``, "The action grid")."""
     dropout_p: float = 0.95
     """Temporal dropout: share of demonstration steps thrown away, in [0, 1) (section 4.1; only the
     full-demonstration variants read it). The ``small`` preset uses 0.8: our demonstrations are
@@ -158,7 +157,9 @@ class StackingConfig:
     """If > 0, temporal dropout keeps at most this many frames of each stage: stage ``s`` keeps
     ``min(ceil(L_s (1 - dropout_p)), max_frames_per_stage)`` of its ``L_s`` steps, drawn within
     the stage, so that the frames (and the cost) of a demonstration grow with its stages, not
-    with how finely it was recorded. 0 = the paper's rule over the whole demonstration."""
+    with how finely it was recorded. It reads the stored stage ends (the segmentation the paper
+    gives only to Snapshot), so the full-demonstration policy then sees them. 0 = the paper's
+    rule over the whole demonstration (every preset)."""
     batch_tasks: int = 8
     """Conditioning demonstrations (tasks drawn with replacement) per batch."""
     batch_grouping: str = "none"
@@ -303,8 +304,9 @@ class StackingConfig:
 def _stacking_presets() -> dict[str, StackingConfig]:
     # small: every stage count (1-7 train, 2-8 test) on 2 cores in an afternoon; what each
     # choice measured is in docs/long_horizons.md and docs/results.md.
-    # - batch_grouping + max_frames_per_stage: long demonstrations pad little and cost about
-    #   their number of stages, not their length in steps.
+    # - batch_grouping: long demonstrations pad little. No per-stage frame cap
+    #   (max_frames_per_stage): it reads the demonstrations' stage ends, which the paper gives
+    #   only to Snapshot, so the full-demonstration policies would see the segmentation.
     # - dropout_p 0.8, not 0.95: at the control rate 0.95 keeps ~3 frames a stage.
     # - ema_decay 0.999: single end-of-round checkpoints swing by tens of points.
     # - evaluation is most of the budget: >= 100 episodes per (split, stage count) cell, and
@@ -320,7 +322,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
         eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
-        train_workers=2, eval_workers=2, dropout_p=0.8, max_frames_per_stage=8,
+        train_workers=2, eval_workers=2, dropout_p=0.8,
         batch_grouping="stages", ema_decay=0.999, eval_steps_per_stage=90,
     )
     ci = dataclasses.replace(
@@ -329,7 +331,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
         iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
         eval_episodes_per_task=2, round_eval_episodes_per_task=None, eval_workers=1,
         eval_min_episodes_per_cell=5, round_eval_min_episodes_per_cell=0,
-        stagewise_episodes_per_stage=0, max_frames_per_stage=3, batch_envs=8,
+        stagewise_episodes_per_stage=0, batch_envs=8,
         train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
     )
     # paper: from the dataclass defaults (the paper's choices: temporal dropout 0.95 over the

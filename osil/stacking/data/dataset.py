@@ -14,9 +14,9 @@ Task groups are named after the layout with ``_`` for spaces (``ab_cde``) and ca
 string, its number of stages and blocks as attributes. Each demonstration stores
 
 * ``obs/{block_rel, gripper_state, block_pos, block_quat, gripper_pos}`` ``(T + 1, ...)``;
-* ``actions`` ``(T, 4)``: the noisy action applied; ``actions_discrete`` ``(T, 4)`` int16: its
-  bins (``cfg.bins``); ``actions_clean`` ``(T, 4)``: the demonstrator's noise-free action in
-  that state (a cleaner regression target, the DAgger label);
+* ``actions`` ``(T, 4)``: the noisy action applied; ``actions_clean`` ``(T, 4)``: the
+  demonstrator's noise-free action in that state (the training target of both heads; the
+  discrete head bins it on its own grid, ``network.ActionGrid``);
 * ``stage_ends`` ``(S,)`` int32: index of the last frame of each stage (the frame at which the
   stage's relation first held), for the Snapshot conditioning;
 * attributes ``layout``, ``seed`` (of its shard), ``attempts`` (episodes run for this
@@ -58,7 +58,7 @@ BLOCK_KEY = "block_rel"
 ROBOT_KEY = "gripper_state"
 TARGET_KEY = "actions_clean"
 DEMO_OBS_KEYS = (BLOCK_KEY, ROBOT_KEY)
-DEMO_EXTRAS = (TARGET_KEY, "actions_discrete", "stage_ends")
+DEMO_EXTRAS = (TARGET_KEY, "stage_ends")
 
 
 def policy_view(demos: Mapping[str, Sequence[StoredDemo]]) -> dict[str, list[StoredDemo]]:
@@ -106,15 +106,12 @@ def layouts_for(cfg: StackingDataConfig) -> dict[str, list[Layout]]:
 
 # ------------------------------------------------------------------------------ collection
 
-def episode_to_demo(ep: dict, bins: Sequence[int], attrs: dict, clean=None) -> StoredDemo:
+def episode_to_demo(ep: dict, attrs: dict, clean=None) -> StoredDemo:
     """A :func:`osil.stacking.world.demonstrator.run_episode` result as a
-    :class:`~osil.data.hdf5.StoredDemo`."""
-    from osil.stacking.world.actions import discretise
-
+    :class:`~osil.data.hdf5.StoredDemo` (``clean``: the noise-free labels, ``actions_clean``)."""
     start = ep["observations"]["block_rel"].shape[0] - ep["actions"].shape[0] - 1
     assert start == 0
     extras = {
-        "actions_discrete": discretise(ep["actions"], bins).astype(np.int16),
         "stage_ends": np.asarray(ep["stage_boundaries"], dtype=np.int32),
     }
     if clean is not None:
@@ -170,7 +167,7 @@ def collect_shard(shard: dict) -> dict[str, list[StoredDemo]]:
         ep = run_episode(env, labelled, rng)
         if ep["success"]:
             demos.append(episode_to_demo(
-                ep, shard["bins"],
+                ep,
                 {"seed": shard["seed"], "attempts": attempts - last,
                  "noise_std": shard["noise_std"]},
                 clean=np.stack(labelled.labels),
@@ -214,7 +211,7 @@ def shards_of(cfg: StackingDataConfig, jobs: Sequence[tuple[Layout, int]], label
             count = min(cfg.demos_per_shard, total - start)
             shards.append({
                 "layout": str(lay), "count": count, "noise_std": cfg.noise_std,
-                "bins": tuple(cfg.bins), "max_attempts": cfg.max_attempts_per_demo * count,
+                "max_attempts": cfg.max_attempts_per_demo * count,
                 "seed": seed_for(cfg.seed, label, str(lay), start),
             })
     return shards

@@ -4,8 +4,8 @@ One round: roll the current policy out on the training tasks (round r executes t
 labeller's action instead of the policy's at each step with probability ``dagger_beta ** r``:
 DAgger's mixture policy, Ross et al. 2011), each episode conditioned on a
 training demonstration of its task; label every visited state with the scripted demonstrator's
-noise-free action (``ScriptedPolicy.act`` with ``LABELLER_PARAMS``: continuous labels where the
-collection demonstrator's jump, see its comment; computed from the observation alone);
+noise-free action (``ScriptedPolicy.act`` with ``LABEL_PARAMS``, the rule the datasets' labels
+follow; computed from the observation alone);
 store each rollout as a :class:`~osil.data.hdf5.StoredDemo` of that task (``actions`` = what
 the policy did, ``extras["actions_clean"]`` = the labels, the regression target); aggregate them
 with the earlier rounds' and retrain. Rollouts only ever serve as observation-action pairs: the
@@ -27,7 +27,6 @@ import numpy as np
 
 from osil.data.hdf5 import StoredDemo
 from osil.stacking.learning.evaluation import NetSpec, make_episodes, run_episodes_in_parts
-from osil.stacking.world.actions import discretise
 
 # A new state: some block moved by 1 mm relative to the gripper, the fingers by 1 mm, or the
 # grip command flipped (the network's inputs; mm is below what the policy resolves anyway).
@@ -48,7 +47,7 @@ def distinct_steps(observations: Mapping[str, np.ndarray], num_steps: int,
     return np.asarray(keep, np.int64)
 
 
-def rollout_to_demo(row: dict, bins: Sequence[int]) -> StoredDemo:
+def rollout_to_demo(row: dict) -> StoredDemo:
     """A recorded episode row (``run_lockstep(record=True)``) as a labelled StoredDemo of its
     distinct states (:func:`distinct_steps`; ``obs`` keeps its final frame after them)."""
     tr = row["trajectory"]
@@ -62,7 +61,6 @@ def rollout_to_demo(row: dict, bins: Sequence[int]) -> StoredDemo:
         actions=np.asarray(tr["actions"], np.float32)[keep],
         extras={
             "actions_clean": labels.astype(np.float32),
-            "actions_discrete": discretise(labels, bins).astype(np.int16),
             "stage_ends": np.asarray(ends, np.int32),
         },
         attrs={"layout": row["layout"], "outcome": row["outcome"],
@@ -71,11 +69,11 @@ def rollout_to_demo(row: dict, bins: Sequence[int]) -> StoredDemo:
     )
 
 
-def rows_to_demos(rows: Sequence[dict], bins: Sequence[int]) -> dict[str, list[StoredDemo]]:
+def rows_to_demos(rows: Sequence[dict]) -> dict[str, list[StoredDemo]]:
     out: dict[str, list[StoredDemo]] = {}
     for r in rows:
         if r["steps"] > 0:
-            out.setdefault(r["task"], []).append(rollout_to_demo(r, bins))
+            out.setdefault(r["task"], []).append(rollout_to_demo(r))
     return out
 
 
@@ -85,7 +83,6 @@ def collect_rollouts(
     episodes_per_task: int,
     seed: int,
     *,
-    bins: Sequence[int] = (21, 21, 21, 2),
     copies: int = 10,
     workers: int = 1,
     batch_envs: int = 16,
@@ -98,7 +95,7 @@ def collect_rollouts(
     """Roll ``net`` out (greedy, ``copies`` ensemble) on the tasks of ``demos``, conditioned on
     those demonstrations; return the labelled rollouts per task and the episode rows (without
     trajectories). ``start_stages="all"``: also from every stage start, one stage each.
-    ``labeller``: ``DemoParams`` of the labelling demonstrator (default ``LABELLER_PARAMS``).
+    ``labeller``: ``DemoParams`` of the labelling demonstrator (default ``LABEL_PARAMS``).
     ``expert_beta``: probability that a rollout step executes the labeller's action instead of
     the policy's (the mixture policy of DAgger; 0: the policy alone). ``parts_dir``: save the
     rollouts in parts there and resume from them (``evaluation.run_episodes_in_parts``).
@@ -109,7 +106,7 @@ def collect_rollouts(
     rows, _ = run_episodes_in_parts(spec, eps, parts_dir, workers=workers,
                                     batch_envs=batch_envs, record=True, labeller=labeller,
                                     expert_beta=expert_beta)
-    new = rows_to_demos(rows, bins)
+    new = rows_to_demos(rows)
     return new, [{k: v for k, v in r.items() if k != "trajectory"} for r in rows]
 
 

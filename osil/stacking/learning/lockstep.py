@@ -100,16 +100,17 @@ def run_lockstep(
     ``record=True`` also returns each episode's visited observations, executed actions and the
     scripted demonstrator's noise-free label of every visited state (for DAgger), under
     ``row["trajectory"]``; ``labeller`` (a ``DemoParams``) tunes that demonstrator
-    (default ``LABELLER_PARAMS``). ``expert_beta > 0`` (DAgger's mixture policy, Ross et al.
-    2011): at each step of a recorded episode the labeller's action is executed instead of the
-    policy's with this probability (drawn from a generator seeded by the episode's seed).
+    (default ``LABEL_PARAMS``, the rule the datasets' labels follow). ``expert_beta > 0``
+    (DAgger's mixture policy, Ross et al. 2011): at each step of a recorded episode the
+    labeller's action is executed instead of the policy's with this probability (drawn from a
+    generator seeded by the episode's seed).
     ``observer`` (an :class:`EpisodeObserver`) sees every episode's start, every policy call and
     every episode's end (watching one episode: its attention maps and frames); with one, every
     episode's ``stage_ends`` are tracked.
 
     Returns (rows in episode order, timing stats: ``policy_s``, ``env_s``, ``steps``, ``calls``).
     """
-    from osil.stacking.world.demonstrator import LABELLER_PARAMS, ScriptedPolicy
+    from osil.stacking.world.demonstrator import LABEL_PARAMS, ScriptedPolicy
 
     # Episodes start grouped by block count (rows still come back in episode order), and a
     # finished environment waits for the next episode with as many blocks, whatever its layout
@@ -156,7 +157,7 @@ def run_lockstep(
             st["obs"] = [ts.observation]
             st["actions"] = []
             st["labeller"] = ScriptedPolicy.for_env(
-                env, params=LABELLER_PARAMS if labeller is None else labeller)
+                env, params=LABEL_PARAMS if labeller is None else labeller)
             if expert_beta > 0:
                 st["mix_rng"] = np.random.default_rng([int(ep["seed"]) % (2**32), _MIX_STREAM])
         slots[slot] = st

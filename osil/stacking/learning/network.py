@@ -137,8 +137,10 @@ class StackingNetConfig:
     in the observation (``robot[:, 1]``): the single close / release step of each grasp, rare
     (~2% of the states) yet decisive; 1.0 = unweighted. Used when :meth:`loss` gets
     ``last_grip``; the batch loss is then the weighted mean."""
-    bins: tuple[int, ...] = (11, 11, 11, 2)
-    """bins per action dimension (discrete head), evenly spaced over [action_low, action_high]"""
+    bins: tuple[int, ...] = (15, 15, 15, 2)
+    """points per action dimension of the discrete head's grid (:class:`ActionGrid`), evenly
+    spaced over [action_low, action_high] with both ends; 15 is the smallest grid measured
+    through which the demonstrator still stacks (``docs/methods.md#the-action-grid``)"""
     action_low: tuple[float, ...] = (-1.0, -1.0, -1.0, -1.0)
     """lowest bin centre per action dimension"""
     action_high: tuple[float, ...] = (1.0, 1.0, 1.0, 1.0)

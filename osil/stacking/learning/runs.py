@@ -165,10 +165,10 @@ class Run:
         return f"{nc.conditioning}_{nc.action_head}"
 
     def labeller_tag(self) -> str:
-        """Short hash of how DAgger labels and rolls out (``LABELLER_PARAMS`` and
+        """Short hash of how DAgger labels and rolls out (``LABEL_PARAMS`` and
         ``dagger_beta``): names the files of DAgger rounds, so that changing either reruns the
         rounds but keeps the BC pre-training."""
-        key: dict = dataclasses.asdict(demonstrator.LABELLER_PARAMS)
+        key: dict = dataclasses.asdict(demonstrator.LABEL_PARAMS)
         if self.cfg.dagger_beta:
             key["dagger_beta"] = self.cfg.dagger_beta
         return config_hash(key)[:8]

@@ -116,8 +116,8 @@ def train_method(
             new, rows = _cached_on_main(rpath, lambda parts, policy=policy, r=r: (
                 dagger.collect_rollouts(
                     policy, data.train, cfg.dagger_episodes_per_task,
-                    seed_for(cfg.seed, cond, r), bins=data.data_config.bins,
-                    copies=cfg.ensemble, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
+                    seed_for(cfg.seed, cond, r), copies=cfg.ensemble,
+                    workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
                     expert_beta=cfg.dagger_beta ** r, parts_dir=parts,
                     steps_per_stage=cfg.eval_steps_per_stage)))
             extra = dagger.aggregate(extra, policy_view(new))  # the file keeps every observation

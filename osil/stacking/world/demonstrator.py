@@ -70,17 +70,16 @@ class DemoParams:
     clearance: float = 0.03  # vertical margin above block tops while travelling
     align_tol: float = 0.01  # xy error below which the gripper may descend
     recenter_tol: float = 0.0  # > 0: open fingers this close (xy) to the grasp point, below
-    # the travel height, slide over it in place instead of rising (an earlier DAgger labeller,
-    # measured and superseded by funnel_slope; 0 for collection)
+    # the travel height, slide over it in place instead of rising (0: off, LABEL_PARAMS)
     funnel_slope: float = 0.0  # > 0: approach inside a cone around the grasp point instead of
     # the rise / approach / descend thresholds: the height allowed above the grasp point is
     # funnel_slope x (xy error - align_tol), capped at the travel height, and sideways motion
     # fades in as the gripper reaches that height, so the label is a continuous function of the
-    # state (the DAgger labeller's LABELLER_PARAMS; 0 for collection)
+    # state (0: off, LABEL_PARAMS)
     funnel_fade: float = 0.02  # below the allowed height by this much: no sideways motion
     track_goal: bool = False  # True: while closing on the source block or releasing it on the
     # target, keep moving towards the grasp / place point instead of standing still, so the
-    # motion label does not jump to zero where the grip label flips (LABELLER_PARAMS)
+    # motion label does not jump to zero where the grip label flips (False: LABEL_PARAMS)
     grasp_tol_xy: float = 0.005  # xy error to start closing
     grasp_tol_z: float = 0.006  # z error to start closing
     grasp_z_offset: float = 0.008  # grip site above the block centre at grasp (tips clear)
@@ -97,24 +96,15 @@ class DemoParams:
     contact_noise_scale: float = 0.3  # collection noise factor in CONTACT_PHASES
 
 
-# The DAgger labeller (learning.evaluation, record=True): the demonstrator with labels that
-# are continuous where a policy of about 1 cm precision lives. The collection demonstrator's
-# thresholds are far tighter than the physics needs (measured, 8 seeds each: grasps succeed with
-# the aim 2 cm off in x and 1.5 cm in y; "resting on" allows half an edge, 2.5 cm), and its
-# labels jump there: descend / rise to the travel height at 1 cm, move / stand still where the
-# grip flips. Rolled-out policies sit right at those jumps and, retrained on them, stall (seen: a
-# policy 1 cm above the grasp point, motion ~0, grip output ~0.6, until the time limit). So the
-# labeller approaches inside a cone (funnel_slope) that is flat within align_tol = 1.2 cm,
-# closes within 1 cm, places within 8 mm, and keeps moving to the grasp / place point while the
-# grip flips (track_goal). Measured (Snapshot, one DAgger round of 5k iterations from the same
-# BC checkpoint at 78% / 27.5% stage-wise success, n = 60 / 40; after 2.5k / 5k iterations,
-# stage 1), with the policy alone in the rollouts: rise-at-1-cm 8% (5k), recentre-in-place 13%
-# (5k), cone only 5% / 22%, cone + tolerances 43% / 28%, all of this 48% / 35%; 5k more BC
-# iterations without rollouts: 38% / 80%. What made DAgger help was the mixture policy
-# (StackingConfig.dagger_beta = 0.5, with this labeller): 100% / 100%, stage 2 27.5%. The
-# mixture with the collection demonstrator as labeller was not measured.
-LABELLER_PARAMS = DemoParams(funnel_slope=2.0, align_tol=0.012, grasp_tol_xy=0.01,
-                             place_tol=0.008, track_goal=True)
+# The one label rule: the parameters of the demonstrator that collects the datasets, labels
+# DAgger's rollouts (learning.lockstep, record=True), is the Demo column, and that the learners'
+# ceiling (learning.ceiling) acts with. A variant with labels continuous where a policy of ~1 cm
+# precision lives (funnel_slope=2.0, align_tol=0.012, grasp_tol_xy=0.01, place_tol=0.008,
+# track_goal=True) once labelled DAgger on one- and two-stage tasks; on its own it knocks over
+# towers of 6 blocks and more (noise-free: 7 / 6 / 3 of 8 episodes at 6 / 7 / 8 stages, every
+# failure a manipulation failure, unquantised and at 11 or 21 bins alike), so it cannot label
+# the long tasks (docs/methods.md#one-label-rule).
+LABEL_PARAMS = DemoParams()
 
 
 class ScriptedPolicy:
@@ -138,7 +128,7 @@ class ScriptedPolicy:
     ):
         self.layout = layout if isinstance(layout, Layout) else Layout.parse(layout)
         self.geometry = geometry if geometry is not None else outcomes.Geometry()
-        self.params = params if params is not None else DemoParams()
+        self.params = params if params is not None else LABEL_PARAMS
         self.max_delta = float(max_delta)
         self.noise_std = float(noise_std)
         self.rng = rng
