@@ -6,7 +6,9 @@ numbers with their 95% intervals, and a verdict at our scale:
 
 * ``holds``: the interval is on the claim's side of its threshold;
 * ``does not hold``: the interval is on the other side;
-* ``cannot tell``: the interval straddles the threshold (too few episodes to say), or the
+* ``cannot tell``: the interval straddles the threshold (too few episodes to say), both
+  policies of a comparison are at the floor (each one's interval below :data:`FLOOR`: a
+  difference between two near-0% policies says nothing about which method is better), or the
   results the claim needs are missing.
 
 Claims of equality ("about as good", "equal across relabellings") need a margin: a difference
@@ -42,6 +44,9 @@ FEW_STAGES = (1, 2)
 MANY_STAGES = (5, 6, 7, 8)
 # Stage counts of "tasks of 5 or more stages" (section 5.1).
 LONG_STAGES = (5, 6, 7, 8)
+# A comparison of two stacking policies whose success intervals both lie below this is at the
+# floor: both fail nearly always, so their difference tests nothing the claim is about.
+FLOOR = 0.05
 # The learned stacking policies of the paper (Figure 6).
 LEARNED = ("bc", "dagger", "snapshot", "final_state")
 
@@ -154,7 +159,18 @@ def claim_final_state_particle(particle: pd.DataFrame) -> tuple[str, str]:
 
 # ------------------------------------------------------------------------------ stacking
 
-def _paired(evals: pd.DataFrame, a: str, b: str, stages=None):
+class _Pair:
+    """Paired outcomes of two methods: their difference and each one's own rate."""
+
+    def __init__(self, x, y):
+        self.diff = paired_difference(x, y)
+        self.rates = (Rate(int(x.sum()), len(x)), Rate(int(y.sum()), len(y)))
+
+    def at_floor(self) -> bool:
+        return all(r.interval[1] < FLOOR for r in self.rates)
+
+
+def _paired(evals: pd.DataFrame, a: str, b: str, stages=None) -> _Pair | None:
     """Paired outcomes of methods ``a`` and ``b`` on the episodes both ran."""
     key = ["task", "episode", "start_stage"]
     sel = evals if stages is None else evals[evals["stages"].isin(list(stages))]
@@ -163,36 +179,46 @@ def _paired(evals: pd.DataFrame, a: str, b: str, stages=None):
     both = x.index.intersection(y.index)
     if not len(both):
         return None
-    return paired_difference(x.loc[both].to_numpy(bool), y.loc[both].to_numpy(bool))
+    return _Pair(x.loc[both].to_numpy(bool), y.loc[both].to_numpy(bool))
 
 
-def _pair_text(name: str, d) -> str:
+def _pair_text(name: str, p: _Pair) -> str:
+    d = p.diff
     lo, hi = d.interval
-    return f"{name}: {_pct(d.difference)} points {_iv(lo, hi)} (n={d.n} paired episodes)"
+    text = f"{name}: {_pct(d.difference)} points {_iv(lo, hi)} (n={d.n} paired episodes)"
+    if p.at_floor():
+        text += f"; both at the floor ({p.rates[0]}, {p.rates[1]})"
+    return text
+
+
+def _pair_verdict(p: _Pair, verdict: str) -> str:
+    return UNSURE if p.at_floor() else verdict
 
 
 def claim_bc_vs_dagger(evals: pd.DataFrame) -> tuple[str, str]:
-    d = _paired(evals, "bc", "dagger")
-    if d is None:
+    p = _paired(evals, "bc", "dagger")
+    if p is None:
         return UNSURE, "BC or DAGGER not evaluated"
-    return within(*d.interval, EQUIVALENCE_MARGIN), _pair_text("BC - DAGGER, all stages", d)
+    return (_pair_verdict(p, within(*p.diff.interval, EQUIVALENCE_MARGIN)),
+            _pair_text("BC - DAGGER, all stages", p))
 
 
 def claim_full_vs_final(evals: pd.DataFrame) -> tuple[str, str]:
-    d = _paired(evals, "dagger", "final_state", LONG_STAGES)
-    if d is None:
+    p = _paired(evals, "dagger", "final_state", LONG_STAGES)
+    if p is None:
         return UNSURE, "no tasks of 5 or more stages evaluated for both"
-    return above(*d.interval, 0.0), _pair_text("DAGGER - final state, 5-8 stages", d)
+    return (_pair_verdict(p, above(*p.diff.interval, 0.0)),
+            _pair_text("DAGGER - final state, 5-8 stages", p))
 
 
 def claim_full_vs_snapshot(evals: pd.DataFrame) -> tuple[str, str]:
     """Non-inferiority: the difference's interval above -margin holds; below 0 fails."""
-    d = _paired(evals, "dagger", "snapshot")
-    if d is None:
+    p = _paired(evals, "dagger", "snapshot")
+    if p is None:
         return UNSURE, "DAGGER or snapshot not evaluated"
-    lo, hi = d.interval
+    lo, hi = p.diff.interval
     verdict = HOLDS if lo > -EQUIVALENCE_MARGIN else FAILS if hi < 0 else UNSURE
-    return verdict, _pair_text("DAGGER - snapshot, all stages", d)
+    return _pair_verdict(p, verdict), _pair_text("DAGGER - snapshot, all stages", p)
 
 
 def claim_ensembles(pairs: pd.DataFrame | None, copies: int = 10) -> tuple[str, str]:

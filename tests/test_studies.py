@@ -423,6 +423,21 @@ def test_claim_verdicts_follow_the_intervals():
         == C.FAILS
 
 
+def test_a_comparison_of_two_policies_at_the_floor_cannot_tell():
+    from osil import claims as C
+
+    rng = np.random.default_rng(1)
+    zero = np.zeros(400, bool)
+    rare = rng.random(400) < 0.012  # ~1%: its interval's top stays below the floor
+    assert C.claim_full_vs_final(_pairs_evals("dagger", "final_state", zero, rare, 6))[0] \
+        == C.UNSURE  # paired, the 1-point gap alone would say "does not hold"
+    verdict, text = C.claim_bc_vs_dagger(_pairs_evals("bc", "dagger", zero, zero))
+    assert verdict == C.UNSURE and "floor" in text  # equal at 0% is no evidence of equality
+    lifted = rng.random(400) < 0.3  # one side off the floor: the verdict is the interval's
+    assert C.claim_full_vs_final(_pairs_evals("dagger", "final_state", lifted, zero, 6))[0] \
+        == C.HOLDS
+
+
 def test_the_failure_claim_counts_manipulation_failures_among_failures():
     from osil import claims as C
 
