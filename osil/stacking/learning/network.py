@@ -202,17 +202,17 @@ class ActionGrid:
         self.bins, self.low, self.high = tuple(int(n) for n in bins), tuple(low), tuple(high)
         if min(self.bins) < 2:
             raise ValueError("every action dimension needs at least 2 bins")
+        self._centers = torch.zeros(len(self.bins), max(self.bins))  # (A, max_bins)
+        for a, (n, lo, hi) in enumerate(zip(self.bins, self.low, self.high, strict=True)):
+            self._centers[a, :n] = lo + (hi - lo) * torch.arange(n) / (n - 1)
 
     @classmethod
     def of(cls, cfg: StackingNetConfig) -> ActionGrid:
         return cls(cfg.bins, cfg.action_low, cfg.action_high)
 
     def centers(self) -> Tensor:
-        """(A, max bins): the points of each dimension, zero-padded to the longest."""
-        out = torch.zeros(len(self.bins), max(self.bins))  # (A, max_bins)
-        for a, (n, lo, hi) in enumerate(zip(self.bins, self.low, self.high, strict=True)):
-            out[a, :n] = lo + (hi - lo) * torch.arange(n) / (n - 1)
-        return out
+        """(A, max bins): the points of each dimension, zero-padded to the longest (a copy)."""
+        return self._centers.clone()
 
     def boundaries(self, dim: int) -> np.ndarray:
         """The ``bins[dim] - 1`` values halfway between neighbouring points of ``dim``: a label
@@ -232,7 +232,7 @@ class ActionGrid:
         """Actions (..., A) -> the nearest grid points (..., A), float32."""
         a = torch.as_tensor(np.asarray(actions, np.float32)).reshape(-1, len(self.bins))
         idx = self.to_bins(a)  # (B, A)
-        out = self.centers().gather(1, idx.t()).t()  # (B, A)
+        out = self._centers.gather(1, idx.t()).t()  # (B, A) computed once, at construction
         return out.numpy().reshape(np.shape(actions))
 
 
