@@ -204,6 +204,14 @@ class StackingConfig:
     """If > 0, replaces ``stagewise_episodes``: at each point, this many one-stage episodes per
     stage index, spread round-robin over the training tasks that have that stage (with 140
     tasks, two per task and stage would be 1 150 episodes a point)."""
+    probe_every_epochs: int = 0
+    """Learning curve of the full-demonstration policies (``bc``'s training and ``dagger``'s
+    rounds): every this many epochs, full-task success of the acting weights on a fixed probe
+    of held-out demonstrations (the same episodes at every point, training and test tasks),
+    added to the epoch's history row (``evaluation.ProbeCallback``; 0: never)."""
+    probe_episodes_per_cell: int = 10
+    """Probe episodes per cell (split x number of stages) at each learning-curve point,
+    spread over the cell's tasks (the first episodes of the final evaluation's)."""
     ensemble: int = 10
     """K downsampled copies of the demonstration whose predictions are averaged (full)."""
     eval_steps_per_stage: int | None = None
@@ -282,7 +290,9 @@ class StackingConfig:
         float_field(self, "dagger_beta", min=0.0, max=1.0)  # a probability per round
         int_field(self, "iterations_per_epoch", 1)
         int_field(self, "stagewise_every_epochs", 0)
-        for name in ("stagewise_episodes", "ensemble", "eval_episodes_per_task"):
+        int_field(self, "probe_every_epochs", 0)
+        for name in ("stagewise_episodes", "ensemble", "eval_episodes_per_task",
+                     "probe_episodes_per_cell"):
             int_field(self, name, 1)
         for name in ("stagewise_episodes_per_stage", "eval_min_episodes_per_cell",
                      "round_eval_min_episodes_per_cell"):
@@ -317,6 +327,8 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # - stage-wise points: 20 one-stage episodes per stage index, not per task and stage.
     # - eval_steps_per_stage 90: episodes that time out are most of the evaluation's steps,
     #   and successes take <= 75 steps a stage in 99 of 100 (the field's docstring).
+    # - learning curve: a probe point every 3 000 iterations (4 in BC, one per DAgger round),
+    #   10 episodes per cell (140 a point; the pooled split intervals decide the plateau).
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
@@ -324,6 +336,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
         train_workers=2, eval_workers=2, dropout_p=0.8,
         batch_grouping="stages", ema_decay=0.999, eval_steps_per_stage=90,
+        probe_every_epochs=30, probe_episodes_per_cell=10,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,
@@ -331,7 +344,8 @@ def _stacking_presets() -> dict[str, StackingConfig]:
         iterations_per_epoch=10, stagewise_every_epochs=2, stagewise_episodes=1, ensemble=2,
         eval_episodes_per_task=2, round_eval_episodes_per_task=None, eval_workers=1,
         eval_min_episodes_per_cell=5, round_eval_min_episodes_per_cell=0,
-        stagewise_episodes_per_stage=0, batch_envs=8,
+        stagewise_episodes_per_stage=0, batch_envs=8, probe_every_epochs=2,
+        probe_episodes_per_cell=1,
         train_workers=1, ema_decay=0.9,  # spans ~10 of its 40 iterations
     )
     # paper: from the dataclass defaults (the paper's choices: temporal dropout 0.95 over the

@@ -27,6 +27,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -281,6 +282,23 @@ def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int
     return out
 
 
+def probe_episodes(demos: Mapping[str, Sequence[StoredDemo]], split_of: Mapping[str, str],
+                   per_cell: int, seed: int, steps_per_stage: int | None = None) -> list[dict]:
+    """Full-task episode specs of a fixed probe: ``per_cell`` episodes per cell (split x number
+    of stages), spread round-robin over the cell's tasks (sorted); the ``j``-th episode of a task
+    is :func:`make_episodes`'s episode ``j`` with this ``seed`` (so, with the final evaluation's
+    seed, the probe is the first episodes of that evaluation)."""
+    cells: dict[tuple, list[str]] = {}
+    for task in sorted(demos):
+        cells.setdefault((split_of.get(task, "train"), layout_of(task).num_stages),
+                         []).append(task)
+    counts: dict[str, int] = {}
+    for tasks in cells.values():
+        for i in range(per_cell):
+            counts[tasks[i % len(tasks)]] = counts.get(tasks[i % len(tasks)], 0) + 1
+    return make_episodes(demos, counts, seed, split_of, steps_per_stage=steps_per_stage)
+
+
 def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]],
              episodes_per_task: int | Mapping[str, int], seed: int,
              split_of: Mapping[str, str] | None = None, *, workers: int = 1,
@@ -376,6 +394,75 @@ class StagewiseCallback(Callback):
         row["stagewise_success"] = float(df["success"].mean())
 
 
+class ProbeCallback(Callback):
+    """Every ``every`` epochs, full-task success of the acting weights on a fixed probe
+    (:func:`probe_episodes`: the same episodes and the same ensemble seed at every point, so
+    that two points differ only by the weights), added to the epoch's row as
+    ``probe_<split><stages>_success`` / ``_episodes`` and ``probe_<split>_success`` / ``_episodes``
+    (all stage counts of the split): the learning curve (:func:`learning_curve`)."""
+
+    def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], split_of: Mapping[str, str],
+                 every: int, per_cell: int, seed: int, ensemble_seed: int, *,
+                 copies: int = 10, workers: int = 1, batch_envs: int = 16,
+                 steps_per_stage: int | None = None):
+        self.episodes = probe_episodes(demos, split_of, per_cell, seed, steps_per_stage)
+        self.every, self.ensemble_seed, self.copies = max(1, every), ensemble_seed, copies
+        self.workers, self.batch_envs = workers, batch_envs
+
+    def on_epoch_end(self, trainer, row: dict) -> None:
+        if row["epoch"] % self.every:
+            return
+        spec = NetSpec.from_net(trainer.eval_model, self.copies, self.ensemble_seed)
+        rows, _ = run_episodes(spec, self.episodes, workers=self.workers,
+                               batch_envs=self.batch_envs)
+        trainer.model.train()
+        df = pd.DataFrame(rows)
+        for (split, stages), g in df.groupby(["split", "stages"]):
+            row[f"probe_{split}{stages}_success"] = float(g["success"].mean())
+            row[f"probe_{split}{stages}_episodes"] = len(g)
+        for split, g in df.groupby("split"):
+            row[f"probe_{split}_success"] = float(g["success"].mean())
+            row[f"probe_{split}_episodes"] = len(g)
+
+
+_PROBE_COLUMN = re.compile(r"probe_(train|test)(\d*)_success")
+
+
+def learning_curve(history: pd.DataFrame) -> pd.DataFrame:
+    """Long table of a history's probe points (:class:`ProbeCallback`): one row per (iteration,
+    split, stages) with ``success``, ``episodes``, the 95% interval ``lo`` / ``hi`` and the
+    ``round``; ``stages`` 0 is the split's pooled row (all its stage counts)."""
+    rows = []
+    for _, r in history.iterrows():
+        for c in history.columns:
+            m = _PROBE_COLUMN.fullmatch(c)
+            if m is None or pd.isna(r.get(c)):
+                continue
+            n = int(r[c.replace("_success", "_episodes")])
+            lo, hi = Rate(round(float(r[c]) * n), n).interval
+            rows.append({"iteration": int(r["iteration"]), "round": int(r.get("round", 0)),
+                         "split": m.group(1), "stages": int(m.group(2) or 0),
+                         "success": float(r[c]), "episodes": n, "lo": lo, "hi": hi})
+    cols = ["iteration", "round", "split", "stages", "success", "episodes", "lo", "hi"]
+    return (pd.DataFrame(rows, columns=cols)
+            .sort_values(["split", "stages", "iteration"], ignore_index=True))
+
+
+def plateau(curve: pd.DataFrame) -> dict[str, bool]:
+    """Per split, whether the last two points of the pooled curve (``stages`` 0 of
+    :func:`learning_curve`) agree: each one's success lies in the other's 95% interval. A split
+    with fewer than two points is not at a plateau."""
+    out = {}
+    for split, g in curve[curve["stages"] == 0].groupby("split"):
+        g = g.sort_values("iteration")
+        if len(g) < 2:
+            out[split] = False
+            continue
+        a, b = g.iloc[-2], g.iloc[-1]
+        out[split] = bool(a["lo"] <= b["success"] <= a["hi"] and b["lo"] <= a["success"] <= b["hi"])
+    return out
+
+
 def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
     """Long table (iteration, stage, success) from a history with ``stage{s}_success``."""
     cols = [c for c in history.columns if c.startswith("stage") and c.endswith("_success")
@@ -390,8 +477,9 @@ def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
 
 
 __all__ = [
-    "NetSpec", "PART_EPISODES", "ScriptedSpec", "StagewiseCallback", "ZeroSpec", "evaluate",
-    "episodes_per_cell", "evaluate_stagewise", "make_episodes", "outcome_breakdown",
+    "NetSpec", "PART_EPISODES", "ProbeCallback", "ScriptedSpec", "StagewiseCallback",
+    "ZeroSpec", "evaluate", "episodes_per_cell", "evaluate_stagewise", "learning_curve",
+    "make_episodes", "outcome_breakdown", "plateau", "probe_episodes",
     "run_episodes", "run_episodes_in_parts", "stagewise_curves",
     "stagewise_episodes", "success_table",
 ]

@@ -8,8 +8,8 @@ the learning code (and, for a data-parallel run of N > 1 processes under torchru
 version of :mod:`osil.distributed`: docs/distributed_training.md). In that folder:
 
 * ``<conditioning>_<head>_round0.pt`` (BC) and ``<conditioning>_<head>_round<r>_lab<hash>.pt``
-  (DAgger round r >= 1; the hash is that of the labeller and ``dagger_beta``,
-  :meth:`Run.labeller_tag`) are :class:`osil.train.Trainer` checkpoints (resume exactly; their
+  (DAgger round r >= 1; the hash is that of the labeller and the round fields: ``dagger_beta``,
+  rollouts per task, iterations per round, :meth:`Run.labeller_tag`) are :class:`osil.train.Trainer` checkpoints (resume exactly; their
   history holds the stage-wise points);
 * ``<...>_round<r>_lab<hash>_by<digest>_rollouts.pkl``: the labelled DAgger rollouts of round r,
   named by the digest of the weights that rolled out (:meth:`Run.rollouts_path`);
@@ -44,11 +44,15 @@ FAMILY = "stacking"
 # speed: worker counts, batch sizes of the lockstep runner, progress output).
 TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p",
                 "max_frames_per_stage", "batch_tasks", "batch_grouping", "pairs_per_demo",
-                "bc_iterations", "dagger_episodes_per_task", "dagger_iterations",
-                "iterations_per_epoch", "stagewise_every_epochs", "stagewise_episodes",
+                "bc_iterations", "iterations_per_epoch", "stagewise_every_epochs",
+                "stagewise_episodes", "probe_every_epochs", "probe_episodes_per_cell",
                 "stagewise_episodes_per_stage", "eval_steps_per_stage", "ensemble",
                 "pos_scale", "robot_scale",
                 "grip_loss", "grip_switch_weight", "attention_init_scale", "max_stages", "seed")
+# The fields that only the DAgger rounds read: they name the rounds' files
+# (:meth:`Run.labeller_tag`), not the run's folder, so that a change reruns the rounds but keeps
+# the BC pre-training.
+ROUND_FIELDS = ("dagger_beta", "dagger_episodes_per_task", "dagger_iterations")
 
 
 def training_device() -> str:
@@ -124,7 +128,8 @@ class Run:
         """This run with config fields that no key holds changed (worker counts): the same
         folder and files."""
         cfg = dataclasses.replace(self.cfg, **changes)
-        if _keyed_fields(cfg) != self.key["train"] or cfg.data_scale != self.cfg.data_scale:
+        if (_keyed_fields(cfg) != self.key["train"] or cfg.data_scale != self.cfg.data_scale
+                or any(getattr(cfg, k) != getattr(self.cfg, k) for k in ROUND_FIELDS)):
             raise ValueError(f"{sorted(changes)} change the run's key: build Run.of(cfg)")
         return dataclasses.replace(self, cfg=cfg)
 
@@ -165,12 +170,12 @@ class Run:
         return f"{nc.conditioning}_{nc.action_head}"
 
     def labeller_tag(self) -> str:
-        """Short hash of how DAgger labels and rolls out (``LABEL_PARAMS`` and
-        ``dagger_beta``): names the files of DAgger rounds, so that changing either reruns the
-        rounds but keeps the BC pre-training."""
+        """Short hash of how DAgger labels, rolls out and retrains (``LABEL_PARAMS`` and
+        :data:`ROUND_FIELDS`: the mixture, rollouts per task, iterations per round): names the
+        files of DAgger rounds, so that changing any reruns the rounds but keeps the BC
+        pre-training."""
         key: dict = dataclasses.asdict(demonstrator.LABEL_PARAMS)
-        if self.cfg.dagger_beta:
-            key["dagger_beta"] = self.cfg.dagger_beta
+        key.update({k: getattr(self.cfg, k) for k in ROUND_FIELDS})
         return config_hash(key)[:8]
 
     def round_stem(self, method: str, round_: int) -> str:
