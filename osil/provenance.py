@@ -167,6 +167,8 @@ UNKEYED: dict[str, str] = {
                                      "slots collected are keyed by their numbers)",
     "osil.stacking.reports.watching": "watches one episode again (never cached) and replays a "
                                       "stored demonstration, checked against the stored one",
+    "osil.stacking.watch": "a shipped policy on a layout of the user's choice; never cached",
+    "osil.cli": "the command line; dispatches to the commands' modules",
 }
 
 

@@ -84,6 +84,7 @@ def video(frames, path: str | os.PathLike, *, fps: float = 25.0) -> str:
     if not frames:
         raise ValueError("no frames")
     if not path.lower().endswith(".gif"):
+        frames = [_pad_to_macro_blocks(f) for f in frames]
         try:
             imageio.mimsave(path, frames, fps=fps)
             return path
@@ -94,6 +95,19 @@ def video(frames, path: str | os.PathLike, *, fps: float = 25.0) -> str:
             warnings.warn(f"no video plugin for this format ({e}); writing {path}", stacklevel=2)
     imageio.mimsave(path, frames, duration=1000.0 / fps, loop=0)
     return path
+
+
+# H.264 codes 16 x 16 macro blocks: ffmpeg would rescale any other size (blurring the frame and
+# warning); the frame is padded with its edge pixels instead.
+_MACRO_BLOCK = 16
+
+
+def _pad_to_macro_blocks(img: np.ndarray) -> np.ndarray:
+    h, w = img.shape[:2]
+    ph, pw = -h % _MACRO_BLOCK, -w % _MACRO_BLOCK
+    if not (ph or pw):
+        return img
+    return np.pad(img, ((0, ph), (0, pw), (0, 0)), mode="edge")
 
 
 def side_by_side(left, right, titles: tuple[str, str] | None = None, gap: int = 4
