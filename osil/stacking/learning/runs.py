@@ -9,8 +9,9 @@ version of :mod:`osil.distributed`: docs/distributed_training.md). In that folde
 
 * ``<conditioning>_<head>_round0.pt`` (BC) and ``<conditioning>_<head>_round<r>_lab<hash>.pt``
   (DAgger round r >= 1; the hash is that of the labeller and the round fields: ``dagger_beta``,
-  rollouts per task, iterations per round, :meth:`Run.labeller_tag`) are :class:`osil.train.Trainer` checkpoints (resume exactly; their
-  history holds the stage-wise points);
+  rollouts per task, iterations per round, :meth:`Run.labeller_tag`) are
+  :class:`osil.train.Trainer` checkpoints (resume exactly; their history holds the stage-wise
+  and learning-curve points);
 * ``<...>_round<r>_lab<hash>_by<digest>_rollouts.pkl``: the labelled DAgger rollouts of round r,
   named by the digest of the weights that rolled out (:meth:`Run.rollouts_path`);
 * ``eval_<method>_<hash>.pkl``: an evaluation, keyed by the weights' digest, the ensemble and
