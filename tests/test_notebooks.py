@@ -107,3 +107,22 @@ def test_every_notebook_is_stored_as_nbformat_writes_it(path: Path):
     written = nbformat.writes(nbformat.reads(text, as_version=4))
     assert text in (written, written + "\n"), \
         f"{path.name}: store it as nbformat writes it (nbformat.write(nbformat.read(p, 4), p))"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_every_notebook_carries_the_kernel_metadata_jupyterlab_writes(path: Path):
+    """JupyterLab writes the running kernel's name and language_info into a notebook when it
+    opens one (and saves it): stored that way, opening and closing a notebook changes nothing
+    (scripts/jupyterlab_check.py checks it in a browser). Only the Python patch release may
+    differ from machine to machine (one line: ``language_info.version``)."""
+    from ipykernel.ipkernel import IPythonKernel
+    from ipykernel.kernelspec import get_kernel_dict
+
+    meta = json.loads(path.read_text())["metadata"]
+    spec = get_kernel_dict()
+    assert meta["kernelspec"] == {"display_name": spec["display_name"],
+                                  "language": spec["language"], "name": "python3"}, path.name
+    info = dict(meta["language_info"])
+    want = dict(IPythonKernel.language_info)
+    assert info.pop("version").split(".")[:2] == want.pop("version").split(".")[:2], path.name
+    assert info == want, path.name
