@@ -54,6 +54,12 @@ def git_commit() -> str:
         return "unknown"
 
 
+# What every ci table and figure says of itself: ci runs a few iterations and episodes to show
+# that the code runs end to end, and its numbers are not results (small's are).
+SMOKE_NOTE = ("ci smoke run: a few iterations and episodes to check that the code runs, "
+              "not a result (the results are the small run's, in figures/)")
+
+
 class Outputs:
     """Writes a notebook's figures and tables and records them in the manifest.
 
@@ -80,6 +86,15 @@ class Outputs:
         self.directory = Path(directory) if directory is not None else figures_dir(scale)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.commit = git_commit()
+
+    @property
+    def smoke(self) -> bool:
+        """Whether this is a ``ci`` run, whose tables and figures each say they are a smoke
+        run (:data:`SMOKE_NOTE`): in the file, in its manifest caption and where it is shown."""
+        return self.scale == "ci"
+
+    def _caption(self, caption: str) -> str:
+        return f"[{SMOKE_NOTE}] {caption}".rstrip() if self.smoke else caption
 
     def _record(self, files: list[str], kind: str, caption: str) -> None:
         # notebooks may run side by side: serialise the manifest's read-modify-write
@@ -110,6 +125,12 @@ class Outputs:
         """Save a matplotlib figure as ``<name>.png`` and ``<name>.pdf``."""
         import io
 
+        if self.smoke and not getattr(fig, "_osil_smoke_mark", False):  # shown, saved, marked
+            fig._osil_smoke_mark = True
+            fig.text(0.5, 1.0, "ci SMOKE RUN: not a result", ha="center", va="bottom",
+                     color="#b00", fontsize=12, fontweight="bold")
+        if self.smoke:
+            print(f"{name}: {SMOKE_NOTE}")
         paths = []
         for ext in ("png", "pdf"):
             buf = io.BytesIO()
@@ -117,7 +138,7 @@ class Outputs:
             path = self.directory / f"{name}.{ext}"
             atomic_write_bytes(path, buf.getvalue())
             paths.append(path)
-        self._record([p.name for p in paths], "figure", caption)
+        self._record([p.name for p in paths], "figure", self._caption(caption))
         return paths
 
     def save_table(self, df, name: str, caption: str = "", float_format: str = "%.1f"):
@@ -131,8 +152,11 @@ class Outputs:
         if flat.index.nlevels > 1:
             flat.index = [" / ".join(str(c) for c in row) for row in flat.index]
         md = (f"{caption}\n\n" if caption else "") + flat.to_markdown(floatfmt=float_format[1:])
+        if self.smoke:
+            md = f"> **{SMOKE_NOTE}**\n\n{md}"
+            print(f"{name}: {SMOKE_NOTE}")
         atomic_write_text(md_path, md + "\n")
-        self._record([csv_path.name, md_path.name], "table", caption)
+        self._record([csv_path.name, md_path.name], "table", self._caption(caption))
         return [csv_path, md_path]
 
     def save_video(self, frames, name: str, caption: str = "", fps: float = 25.0) -> Path:
@@ -163,7 +187,7 @@ class Outputs:
         finally:
             tmp.unlink(missing_ok=True)
             reserved.unlink(missing_ok=True)
-        self._record([path.name], "video", caption)
+        self._record([path.name], "video", self._caption(caption))
         return path
 
 

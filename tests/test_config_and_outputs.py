@@ -87,6 +87,31 @@ def test_outputs_write_files_and_manifest(tmp_path):
     assert {"commit", "date", "scale", "config"} <= set(manifest["fig.png"])
 
 
+@pytest.mark.parametrize("scale", ["ci", "small"])
+def test_every_ci_table_and_figure_says_it_is_a_smoke_run(tmp_path, scale, capsys):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from osil.figures import SMOKE_NOTE
+
+    out = Outputs("99_test.ipynb", scale, {"seed": 3}, directory=tmp_path)
+    fig, ax = plt.subplots()
+    out.save_figure(fig, "fig", caption="a figure")
+    out.save_figure(fig, "fig2")  # saved twice: marked once
+    out.save_table(pd.DataFrame({"a": [1.0]}), "tab", caption="cap")
+    smoke = scale == "ci"
+    marks = [t for t in fig.texts if "SMOKE RUN" in t.get_text()]
+    assert len(marks) == (1 if smoke else 0)
+    assert (SMOKE_NOTE in (tmp_path / "tab.md").read_text()) == smoke
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert (SMOKE_NOTE in manifest["tab.md"]["caption"]) == smoke
+    assert (SMOKE_NOTE in manifest["fig.png"]["caption"]) == smoke
+    assert manifest["tab.md"]["caption"].endswith("cap")
+    assert (SMOKE_NOTE in capsys.readouterr().out) == smoke  # beside it in the notebook
+
+
 def test_a_table_and_a_figure_of_one_name_keep_both_entries(tmp_path):
     import matplotlib
 
