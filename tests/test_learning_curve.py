@@ -115,3 +115,18 @@ def test_the_probe_callback_writes_one_point_per_cell_and_repeats_on_the_same_we
     assert rows[0]["probe_train1_episodes"] == rows[0]["probe_test2_episodes"] == 2
     assert rows[0]["probe_train_episodes"] == 2 and 0 <= rows[0]["probe_test_success"] <= 1
     assert trainer.model.training  # handed back in training mode
+
+
+def test_the_learning_curve_figure_says_per_split_whether_it_is_at_a_plateau():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from osil.stacking.reports import plots
+
+    curve = EV.learning_curve(_history([(100, (2, 40), (0, 30)), (200, (20, 40), (5, 30)),
+                                        (300, (35, 40), (6, 30))]))
+    train, test = plots.plot_learning_curve(curve, bc_iterations=200)
+    assert "still changing" in train.get_title() and "agree" in test.get_title()
+    labels = test.get_legend().get_texts()
+    assert [t.get_text().split(" (")[0] for t in labels] == [
+        "1 stage", "all stage counts", "paper, after its training"]

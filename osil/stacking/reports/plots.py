@@ -11,16 +11,11 @@ import pandas as pd
 
 from osil import reference
 from osil.plotting import MARKERS, OKABE_ITO, PAPER_MARK, per_point
-from osil.stacking.config import StackingConfig
 from osil.stacking.methods import PRETTY
 from osil.stacking.reports import tables
 
 # One colour per policy on every stacking figure (Okabe-Ito, osil.plotting): Demo grey (light
 # enough for the black interval lines on it), the paper's four policies first, the variants after.
-VIRIDIS_MAX = 0.85
-"""The top of the viridis range that ordered series (stage counts) use."""
-
-
 METHOD_COLOURS = {
     "demo": "#999999", "bc": OKABE_ITO["blue"], "dagger": OKABE_ITO["orange"],
     "snapshot": OKABE_ITO["bluish green"], "final_state": OKABE_ITO["vermillion"],
@@ -234,50 +229,70 @@ def plot_demonstrator_success(table: pd.DataFrame, ax=None):
     return ax
 
 
-def plot_success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame, axes=None):
-    """Success against training iterations per number of stages (:func:`success_by_iterations`):
-    one row of panels per DAgger method, training and test tasks side by side, one line per
-    stage count with 95% intervals; the paper's final number of that method as a tick at the
-    right edge."""
+def plot_learning_curve(curve: pd.DataFrame, bc_iterations: int | None = None, axes=None,
+                        method: str = "dagger"):
+    """The full-demonstration policy's learning curve (``evaluation.learning_curve``): success
+    on the fixed probe against training iterations, training and test tasks side by side; per
+    split the pooled success (thick black, its 95% interval shaded) and one line per stage count
+    (thin, one colour and marker each); the paper's final number for each stage count
+    (``method``'s column of Tables 3-4) as a hollow marker at the right edge, in the legend;
+    a dotted line where BC ends and the DAgger rounds begin (``bc_iterations``). Each panel's
+    title says whether its last two pooled points agree (``evaluation.plateau``)."""
     import matplotlib.pyplot as plt
 
-    from osil.plotting import interval_errorbars
+    from osil.plotting import qualitative_colours
+    from osil.stacking.learning.evaluation import plateau
 
-    t = tables.success_by_iterations(cfg, rounds)
-    methods = [m for m in PRETTY if m in set(t["method"])]
-    all_stages = sorted(t["stages"].unique())  # one colour per stage count on every panel
-    # stage counts are ordered: a sequential map, stopped short of viridis' pale yellow end,
-    # which is hard to see on white
-    colour_of = {s: plt.cm.viridis(VIRIDIS_MAX * i / max(1, len(all_stages) - 1))
-                 for i, s in enumerate(all_stages)}
+    at_plateau = plateau(curve)
+    stages = sorted(s for s in curve["stages"].unique() if s > 0)
+    colour_of = dict(zip(stages, qualitative_colours(len(stages))))
+    marker_of = dict(zip(stages, MARKERS))
     if axes is None:
-        _, axes = plt.subplots(len(methods), 2, figsize=(10, 2.9 * len(methods)),
-                               squeeze=False, sharex=True, sharey=True)
-    for row, m in zip(axes, methods):
-        for ax, split in zip(row, ("train", "test")):
-            sub = t[(t["method"] == m) & (t["split"] == split)]
-            ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
-            for s in sorted(sub["stages"].unique()):
-                g = sub[sub["stages"] == s].sort_values("iterations")
-                colour = colour_of[s]
-                ax.errorbar(g["iterations"] / 1000, 100 * g["success"],
-                            yerr=interval_errorbars(g["success"], g["ci_low"], g["ci_high"]),
-                            marker="o", ms=3, capsize=2, color=colour,
-                            label=f"{s} stage{'' if s == 1 else 's'}")
-                if m in ref.columns and s in ref.index:
-                    ax.scatter([g["iterations"].max() / 1000], [ref.loc[s, m]], marker="_",
-                               s=120, color=colour, zorder=3)
-            ax.set_title(f"{PRETTY[m]}, {'training' if split == 'train' else 'test'} tasks")
-            ax.set_ylim(-3, 103)
-            ax.grid(alpha=0.3)
-        row[0].set_ylabel("success (%)")
-        handles = {}
-        for ax in row:
-            for h, label in zip(*ax.get_legend_handles_labels()):
-                handles.setdefault(label, h)
-        order = sorted(handles, key=lambda label: int(label.split()[0]))
-        row[1].legend([handles[k] for k in order], order, fontsize=7, loc="upper left",
-                      bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
-    for ax in axes[-1]:
+        _, axes = plt.subplots(1, 2, figsize=(12, 4.2), sharey=True)
+    right = curve["iteration"].max() / 1000
+    for ax, split in zip(axes, ("train", "test")):
+        sub = curve[curve["split"] == split]
+        ref = reference.TABLE_3 if split == "train" else reference.TABLE_4
+        for s in stages:
+            g = sub[sub["stages"] == s].sort_values("iteration")
+            if g.empty:
+                continue
+            ax.plot(g["iteration"] / 1000, 100 * g["success"], marker=marker_of[s], ms=4,
+                    lw=1, color=colour_of[s], label=f"{s} stage{'' if s == 1 else 's'} "
+                    f"(n = {int(g['episodes'].iloc[-1])} a point)")
+            if method in ref.columns and s in ref.index:
+                ax.scatter([right * 1.02], [ref.loc[s, method]], marker=marker_of[s], s=40,
+                           facecolors="none", edgecolors=colour_of[s], linewidths=1.3,
+                           zorder=4, clip_on=False)
+        pooled = sub[sub["stages"] == 0].sort_values("iteration")
+        if len(pooled):
+            x = pooled["iteration"] / 1000
+            ax.fill_between(x, 100 * pooled["lo"], 100 * pooled["hi"], color="black",
+                            alpha=0.12, lw=0)
+            ax.plot(x, 100 * pooled["success"], color="black", lw=2.5, marker="o", ms=5,
+                    label=f"all stage counts (n = {int(pooled['episodes'].iloc[-1])} a "
+                    "point, 95% interval shaded)")
+        if bc_iterations and bc_iterations / 1000 < right:
+            ax.axvline(bc_iterations / 1000, color="grey", ls=":", lw=1)
+            ax.text(bc_iterations / 1000, 101, " DAgger rounds", fontsize=8, color="grey",
+                    va="bottom")
+        verdict = ("last two points agree" if at_plateau.get(split)
+                   else "still changing (last two points disagree)")
+        ax.set_title(f"{'Training' if split == 'train' else 'Test'} tasks: {verdict}",
+                     fontsize=10)
         ax.set_xlabel("training iterations (thousands)")
+        ax.set_ylim(-3, 108)
+        ax.grid(alpha=0.3)
+    axes[0].set_ylabel("success on the probe (%)")
+    seen: dict = {}  # every stage count of either panel, once, in order (pooled last)
+    for ax in axes:
+        for h, label in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(label.split(" (")[0], (h, label))
+    order = sorted(seen, key=lambda k: (k.startswith("all"), int(k.split()[0])
+                                        if k[0].isdigit() else 0))
+    handles, labels = [seen[k][0] for k in order], [seen[k][1] for k in order]
+    paper = plt.Line2D([], [], ls="none", marker="o", mfc="none", mec="black",
+                       label="paper, after its training (Tables 3-4; marker = stage count)")
+    axes[1].legend(handles + [paper], labels + [paper.get_label()], fontsize=7,
+                   loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0)
     return axes

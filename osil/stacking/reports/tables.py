@@ -230,15 +230,3 @@ def demonstrator_success_table(episodes) -> pd.DataFrame:
     cols = ["setting", "stages", "successes", "episodes", "success", "ci_low", "ci_high",
             "paper"]
     return pd.concat(parts, ignore_index=True)[cols]
-
-
-def success_by_iterations(cfg: StackingConfig, rounds: pd.DataFrame) -> pd.DataFrame:
-    """Full-episode success of every DAgger method after each round (:func:`experiment.by_round`
-    rows) against the training iterations it had then (``bc_iterations + round *
-    dagger_iterations``): one row per (method, split, stages, round) with the interval and
-    episode count."""
-    if rounds is None or not len(rounds):
-        return pd.DataFrame()
-    t = evaluation.success_table(rounds, by=("method", "split", "stages", "round")).reset_index()
-    t["iterations"] = cfg.bc_iterations + t["round"] * cfg.dagger_iterations
-    return t
