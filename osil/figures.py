@@ -4,7 +4,10 @@ Every artefact in ``figures/`` is written through :class:`Outputs`, and ``figure
 has one entry per written file, keyed by its file name (``"fig3_stacking_success.png"``): its
 ``kind`` (figure or table), ``files`` (every file of the save call that wrote it, itself
 included), ``caption``, and the ``notebook``, ``scale``, ``seeds``, ``commit``, ``date`` and
-``config`` that produced it. Keys are file names, not save names, because a figure and a table
+``config`` that produced it, and, for results of learned policies, ``policies``: the run that
+trained them (:func:`osil.stacking.learning.shipped.policies_id`, the name of the shipped card's
+run), so that :func:`policies_of` can tell whether two learned figures share their policies.
+Keys are file names, not save names, because a figure and a table
 may share a name (``stacking_task_set.png`` and ``stacking_task_set.csv``) and must not
 overwrite each other's entries. Runs at ``ci`` scale write into a scratch folder
 (``scratch/figures-ci`` or ``$OSIL_FIGURES_DIR``) and never touch ``figures/``.
@@ -69,6 +72,8 @@ class Outputs:
         seeds: the seeds that determine the run (a dict, e.g. ``{"seed": 0}``).
         config: the run's config (a dict), recorded with each entry.
         directory: where to write; defaults to :func:`figures_dir`.
+        policies: the learned policies behind every result this notebook writes (their run's
+            id), recorded in each entry; None for a notebook of no learned policy.
     """
 
     def __init__(
@@ -78,8 +83,10 @@ class Outputs:
         seeds: dict[str, Any],
         config: dict[str, Any] | None = None,
         directory: str | Path | None = None,
+        policies: str | None = None,
     ):
         self.notebook = notebook
+        self.policies = policies
         self.scale = scale
         self.seeds = dict(seeds)
         self.config = config or {}
@@ -116,6 +123,8 @@ class Outputs:
             "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
             "config": self.config,
         }
+        if self.policies is not None:
+            entry["policies"] = self.policies
         for file in files:  # one entry per file: see the module docstring
             manifest[file] = entry
         text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
@@ -203,3 +212,18 @@ def _even(frame):
 
     f = np.asarray(frame, np.uint8)
     return f[: f.shape[0] // 2 * 2, : f.shape[1] // 2 * 2]
+
+
+# The notebooks whose every figure and table is a result of learned stacking policies.
+LEARNED_NOTEBOOKS = ("03_stacking.ipynb", "04_ensembles_failures.ipynb")
+
+
+def policies_of(manifest: dict, notebooks=LEARNED_NOTEBOOKS) -> dict[str, list[str]]:
+    """The learned policies behind the files of ``notebooks`` in ``manifest`` (a manifest's
+    dict): ``{policies id: [files]}``, with the files that name none under ``"(none named)"``.
+    One key means every learned figure and table comes from one set of policies."""
+    out: dict[str, list[str]] = {}
+    for name, entry in sorted(manifest.items()):
+        if entry.get("notebook") in notebooks:
+            out.setdefault(entry.get("policies") or "(none named)", []).append(name)
+    return out

@@ -112,6 +112,24 @@ def test_every_ci_table_and_figure_says_it_is_a_smoke_run(tmp_path, scale, capsy
     assert (SMOKE_NOTE in capsys.readouterr().out) == smoke  # beside it in the notebook
 
 
+def test_the_manifest_names_the_policies_behind_each_learned_result(tmp_path):
+    from osil.figures import policies_of
+
+    for notebook, policies in (("03_stacking.ipynb", "run1"), ("04_ensembles_failures.ipynb",
+                                                              "run1"), ("01_data.ipynb", None)):
+        out = Outputs(notebook, "small", {"seed": 0}, directory=tmp_path, policies=policies)
+        out.save_table(pd.DataFrame({"a": [1.0]}), notebook[:2])
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["03.md"]["policies"] == "run1" and "policies" not in manifest["01.md"]
+    assert policies_of(manifest) == {"run1": ["03.csv", "03.md", "04.csv", "04.md"]}
+    Outputs("04_ensembles_failures.ipynb", "small", {"seed": 0}, directory=tmp_path,
+            policies="run2").save_table(pd.DataFrame({"a": [1.0]}), "04")
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert policies_of(manifest) == {"run1": ["03.csv", "03.md"], "run2": ["04.csv", "04.md"]}
+    manifest["03.md"].pop("policies")
+    assert policies_of(manifest)["(none named)"] == ["03.md"]
+
+
 def test_a_table_and_a_figure_of_one_name_keep_both_entries(tmp_path):
     import matplotlib
 

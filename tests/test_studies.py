@@ -569,6 +569,7 @@ def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, t
     folder = shipped.ship(cfg, res, "ci", commit="test")
     assert sorted(p.name for p in folder.iterdir()) == [
         "README.md", "bc.pt", "card.json", "dagger.pt", "evaluations.csv.gz"]
+    assert shipped.card("ci")["run"] == shipped.policies_id(cfg) == Run.of(cfg).dir.name
     cached = training.load_policy(cfg, "dagger")
     shutil.rmtree(Run.of(cfg).folder())  # a fresh clone: nothing cached
     net = shipped.load_policy(cfg, "dagger")

@@ -100,7 +100,7 @@ def shipped_policy(method: str = "dagger", scale: str = "small"):
         raise PolicyNotShipped(
             f"no shipped {method!r} policy for scale {scale!r} in {folder}"
             + (f" (shipped: {', '.join(have)})" if have else " (none is shipped there)")
-            + "; train one with notebooks/03_stacking.ipynb, which ships its policies")
+            + "; run notebooks/03_stacking.ipynb at that scale, which trains and ships them")
     payload = torch.load(io.BytesIO(shipped._read_shipped(path)), map_location="cpu",
                          weights_only=False)
     nc = {k: tuple(v) if isinstance(v, list) else v

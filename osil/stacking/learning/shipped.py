@@ -96,6 +96,13 @@ def card(scale: str) -> dict | None:
         raise CorruptFileError(path, f"is not a readable card ({exc})", _RESTORE) from None
 
 
+def policies_id(cfg: StackingConfig | Run) -> str:
+    """The id of the policies a run trains (the hash of its run key, the name of its cache
+    folder, ``run`` in the card it ships): what every figure of notebooks 03 and 04 records as
+    ``policies`` in ``figures/manifest.json``."""
+    return Run.of(cfg).dir.name
+
+
 def why_not_shipped(cfg: StackingConfig | Run, scale: str) -> str | None:
     """None if the policies shipped for ``scale`` were trained by exactly ``cfg``'s run (same
     run key), else why not."""
@@ -235,7 +242,7 @@ def ship(cfg: StackingConfig | Run, results: experiment.Results, scale: str, com
     ev[cols].to_csv(buf, index=False, compression={"method": "gzip", "mtime": 0})
     atomic_write_bytes(out / "evaluations.csv.gz", buf.getvalue())
     info = {"scale": scale, "commit": commit, "config": config_dict(cfg), "run_key": key,
-            "methods": summary}
+            "run": policies_id(run), "methods": summary}
     atomic_write_text(out / "card.json", json.dumps(info, indent=2, sort_keys=True) + "\n")
     atomic_write_text(out / "README.md", _card_markdown(info, ev))
     return out
