@@ -156,6 +156,35 @@ def test_watching_an_episode_runs_the_evaluations_episode(real_demos):
         assert w.demo_stage_ends == [int(x) for x in ep["demo"].extras["stage_ends"]]
 
 
+def test_the_attention_figures_cut_a_final_stall_and_say_the_outcome(real_demos):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
+    spec = EV.NetSpec.from_net(net, copies=1, seed=5)
+    (ep,) = EV.make_episodes(real_demos, 1, seed=0, steps_per_stage=60)
+    w = watching.watch_episode(spec, ep)
+    steps = w.row["steps"]
+    shown = watching.shown_steps(w)
+    pos = np.concatenate([w.observations["block_pos"].reshape(steps + 1, -1),
+                          w.observations["gripper_pos"]], 1)
+    moves = [t for t in range(1, steps + 1)
+             if np.abs(pos[t] - pos[t - 1]).max() > watching.STALL_TOL]
+    assert shown >= min(steps, (moves[-1] if moves else 0) + watching.STALL_MARGIN) or \
+        shown == steps
+    stalled = dataclasses.replace(w, observations={  # nothing moves after step 5
+        k: np.concatenate([v[:6], np.repeat(v[5:6], len(v) - 6, 0)]) for k, v in
+        w.observations.items()})
+    assert watching.shown_steps(stalled) == min(steps, 5 + watching.STALL_MARGIN)
+    for plot in (watching.plot_block_attention, watching.plot_demo_attention):
+        axes = plot(stalled)
+        title = axes[0].get_title()
+        assert w.row["outcome"].replace("_", " ") in title and f"after {steps} steps" in title
+        assert axes[0].images[0].get_array().shape[1] == watching.shown_steps(stalled)
+        assert ("not shown" in title) == (watching.shown_steps(stalled) < steps)
+        assert any(a.get_label() == "<colorbar>" for a in axes[0].figure.axes)
+
+
 def test_watching_a_one_stage_episode_stops_after_its_stage(real_demos):
     net = build_net(StackingNetConfig(**TINY), real_demos, 0, 2, 4)
     spec = EV.NetSpec.from_net(net, copies=1, seed=5)

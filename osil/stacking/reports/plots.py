@@ -95,7 +95,9 @@ def plot_success_by_stages(table: pd.DataFrame, split: str, ax=None, paper: bool
 
 def plot_stagewise_curves(table, cols: int = 3):
     """Figure 7 from :func:`stagewise_table` (a ``{method: TrainResult}`` is turned into it):
-    one panel for all stages pooled, then one per stage, in a grid with shared axes; per method
+    one panel for all stages pooled, then one per stage, numbered as the paper's Figure 7
+    ("stage k": k stackings done before the episode, the policy does the next; the table's
+    ``stage`` is k + 1), in a grid with shared axes; per method
     its success with the 95% interval (methods dodged sideways, so that BC's curve, DAGGER's
     round 0, and points at 0% stay visible); a dotted vertical line where each DAgger round
     starts; the episodes per point in each panel's title. Returns the axes (2-D)."""
@@ -132,7 +134,8 @@ def plot_stagewise_curves(table, cols: int = 3):
                     marker=MARKERS[i], ms=4, lw=1.5, zorder=3)
         for _, it in starts:
             ax.axvline(it / 1000, color="0.35", ls=":", lw=1.1, zorder=0)
-        label = "all stages" if stage == "all" else f"stage {stage}"
+        # numbered as the paper's Figure 7: "stage k" = k stackings done, the (k+1)-th to do
+        label = "all stages" if stage == "all" else f"stage {int(stage) - 1}"
         ax.set_title(f"{label} (n = {per_point(sub)} per point)", fontsize=10)
         ax.set_ylim(-3, 105)
         ax.grid(alpha=0.3)

@@ -229,35 +229,85 @@ def _stage_lines(ax, steps, horizontal=False):
         (ax.axhline if horizontal else ax.axvline)(s - 0.5, color="white", lw=0.8, ls="--")
 
 
+# Steps shown after the last change of state when an episode stalls until its time limit (the
+# stall itself is one column repeated; the title says how long it lasted).
+STALL_MARGIN = 10
+
+
+# A step moves something when the gripper or a block is this far (m, max per axis: above the
+# few millimetres a held block sinks over hundreds of stalled steps, below two of the smallest
+# moves of the action grid) from where it was at the last step that moved something: a stalled
+# policy may still flip its grip command or its fingers, but the arm and the blocks stay put.
+STALL_TOL = 1e-2
+
+
+def shown_steps(watched: Watched) -> int:
+    """How many steps an attention figure shows: all of them, or, when the execution ends in a
+    stall (neither the gripper nor a block moved by more than :data:`STALL_TOL` since some step),
+    the steps up to that last move and :data:`STALL_MARGIN` more."""
+    steps = int(watched.row["steps"])
+    obs = watched.observations
+    pos = np.concatenate([np.asarray(obs["block_pos"][:steps + 1], np.float64).reshape(
+        steps + 1, -1), np.asarray(obs["gripper_pos"][:steps + 1], np.float64)], 1)
+    last = 0
+    for t in range(1, steps + 1):
+        if np.abs(pos[t] - pos[last]).max() > STALL_TOL:
+            last = t
+    return min(steps, last + STALL_MARGIN)
+
+
+def _title(watched: Watched, what: str, shown: int) -> str:
+    row = watched.row
+    steps = int(row["steps"])
+    outcome = row["outcome"].replace("_", " ")
+    stall = (f"; steps {shown}-{steps} not shown: a stall, nothing moved" if shown < steps
+             else "")
+    return (f"{what}, {row['layout']}\n{outcome} after {steps} steps, "
+            f"{row['stages_completed']} of {_stages(row)} stages done{stall}")
+
+
+def _stages(row) -> int:
+    from osil.stacking.data.dataset import layout_of
+
+    return layout_of(row["task"] if "task" in row else row["layout"].replace(" ", "_")).num_stages
+
+
 def plot_block_attention(watched: Watched, axes=None, copy: int = 0):
     """Figures 4(a) and 8: attention over the blocks of the current state (the final
-    attention's 2 queries x H heads) at every step, ``copy``'s of the ensemble; dashed lines:
-    the steps at which a stage completed."""
+    attention's 2 queries x H heads) at every step, ``copy``'s of the ensemble, with a colour
+    bar; dashed lines: the steps at which a stage completed. The title gives the episode's
+    outcome; a stall at the end is cut (:func:`shown_steps`)."""
     import matplotlib.pyplot as plt
 
     w = watched.attention["final"][:, copy]  # (steps, 2, H, N)
     steps, Q, H, N = w.shape
+    shown = min(steps, shown_steps(watched))
     if axes is None:
-        _, axes = plt.subplots(Q * H, 1, figsize=(10, 1.1 * Q * H + 0.6), sharex=True,
-                               squeeze=False)
+        fig, axes = plt.subplots(Q * H, 1, figsize=(11, 1.3 * Q * H + 0.9), sharex=True,
+                                 squeeze=False, layout="constrained")
         axes = axes[:, 0]
     letters = [chr(97 + i) for i in range(N)]
     for i, ax in enumerate(axes):
         q, h = divmod(i, H)
-        ax.imshow(w[:, q, h].T, aspect="auto", cmap="viridis", vmin=0, vmax=1,
-                  interpolation="nearest")
-        ax.set_yticks(range(N), letters, fontsize=7)
-        ax.set_ylabel(f"q{q} h{h}", fontsize=7)
-        _stage_lines(ax, watched.row["stage_ends"])
-    axes[-1].set_xlabel("step of the execution (dashed: a stage completed)")
-    axes[0].set_title(f"Attention over the current blocks, {watched.row['layout']}")
+        im = ax.imshow(w[:shown, q, h].T, aspect="auto", cmap="viridis", vmin=0, vmax=1,
+                       interpolation="nearest")
+        ax.set_yticks(range(N), letters, fontsize=9)
+        ax.set_ylabel(f"query {q}\nhead {h}", fontsize=9)
+        _stage_lines(ax, [e for e in watched.row["stage_ends"] if e <= shown])
+    axes[0].figure.colorbar(im, ax=list(axes), label="attention weight", fraction=0.025,
+                            pad=0.01)
+    axes[-1].set_xlabel("step of the execution (dashed: a stage completed)", fontsize=10)
+    axes[0].set_title(_title(watched, "Attention over the current blocks", shown),
+                      fontsize=10)
     return axes
 
 
 def plot_demo_attention(watched: Watched, axes=None, copy: int = 0):
     """Figures 4(b) and 9: attention over the downsampled demonstration at every step, per
-    LSTM step and head, ``copy``'s of the ensemble; y: the embedded frames (labelled by their
-    demonstration frame), dashed: the demonstration's stage ends and the execution's."""
+    LSTM step and head, ``copy``'s of the ensemble, with a colour bar; y: the embedded frames
+    (labelled by their demonstration frame), dashed: the demonstration's stage ends and the
+    execution's. The title gives the episode's outcome; a stall at the end is cut
+    (:func:`shown_steps`)."""
     import matplotlib.pyplot as plt
 
     names = sorted((n for n in watched.attention if n.startswith("temporal/")),
@@ -265,26 +315,34 @@ def plot_demo_attention(watched: Watched, axes=None, copy: int = 0):
     H = watched.attention[names[0]].shape[2]
     frames = watched.demo_frames[copy]
     real = frames[frames >= 0]
+    shown = shown_steps(watched)
     if axes is None:
-        _, axes = plt.subplots(len(names) * H, 1, figsize=(10, 1.5 * len(names) * H + 0.6),
-                               sharex=True, squeeze=False)
+        fig, axes = plt.subplots(len(names) * H, 1, figsize=(11, 1.6 * len(names) * H + 0.9),
+                                 sharex=True, squeeze=False, layout="constrained")
         axes = axes[:, 0]
     # the embedded frame index at which each demonstration stage ends
     ends = [int(np.searchsorted(real, e, side="right")) for e in watched.demo_stage_ends]
+    # one colour scale for every panel (the weights spread over many frames: a fixed [0, 1]
+    # would show them all dark)
+    top = max(float(watched.attention[n][:shown, copy, :, : len(real)].max()) for n in names)
     for i, ax in enumerate(axes):
         s, h = divmod(i, H)
-        w = watched.attention[names[s]][:, copy, h, : len(real)]  # (steps, T')
-        ax.imshow(w.T, aspect="auto", cmap="viridis", interpolation="nearest")
+        w = watched.attention[names[s]][:shown, copy, h, : len(real)]  # (steps, T')
+        im = ax.imshow(w.T, aspect="auto", cmap="viridis", vmin=0, vmax=top,
+                       interpolation="nearest")
         ticks = (np.arange(len(real)) if len(real) <= 12
                  else np.linspace(0, len(real) - 1, 6).astype(int))
-        ax.set_yticks(ticks, [str(real[t]) for t in ticks], fontsize=6)
-        ax.set_ylabel(f"LSTM {s} h{h}", fontsize=7)
-        _stage_lines(ax, watched.row["stage_ends"])
+        ax.set_yticks(ticks, [str(real[t]) for t in ticks], fontsize=8)
+        ax.set_ylabel(f"LSTM step {s}\nhead {h}", fontsize=9)
+        _stage_lines(ax, [e for e in watched.row["stage_ends"] if e <= shown])
         _stage_lines(ax, ends, horizontal=True)
-    axes[-1].set_xlabel("step of the execution")
-    axes[0].set_title(f"Attention over the downsampled demonstration ({len(real)} of its "
-                      f"{watched.demo_length} frames; y: demonstration frame), "
-                      f"{watched.row['layout']}")
+    axes[0].figure.colorbar(im, ax=list(axes), label="attention weight", fraction=0.025,
+                            pad=0.01)
+    axes[-1].set_xlabel("step of the execution (y: demonstration frame; dashed: stage ends)",
+                        fontsize=10)
+    axes[0].set_title(_title(watched, f"Attention over the downsampled demonstration "
+                             f"({len(real)} of its {watched.demo_length} frames)", shown),
+                      fontsize=10)
     return axes
 
 
