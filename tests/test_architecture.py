@@ -4,9 +4,11 @@ module reaches another's private names.
 Layers of ``osil.stacking``, lowest first: ``world`` (the environment, the scripted
 demonstrator, rendering), then the family's ``config`` and ``methods``, then ``data``
 (datasets, splits, held-out and relabelled demonstrations), ``learning`` (network, policy,
-evaluation, DAgger, training, runs) and ``reports`` (tables, plots, workload, the studies).
+evaluation, DAgger, training, runs), ``reports`` (tables, plots, workload, the studies) and
+``watch`` (a shipped policy on a layout of the user's choice, on top of them all).
 A module may import its own layer and the layers below. The shared modules (``osil.config``,
-``osil.io``, ``osil.provenance``, ...) import no family.
+``osil.io``, ``osil.provenance``, ...) import no family; the command line (``osil.cli``), the
+top of everything, dispatches to the families.
 """
 
 from __future__ import annotations
@@ -20,7 +22,8 @@ import osil
 
 ROOT = Path(osil.__file__).parent
 STACKING_LAYERS = {"world": 0, "config": 1, "methods": 1, "data": 2, "learning": 3,
-                   "reports": 4}
+                   "reports": 4, "watch": 5}
+ENTRY_POINTS = ("osil.cli",)  # above every family: may import any
 FAMILIES = ("osil.stacking", "osil.particle")
 
 
@@ -75,7 +78,7 @@ def upward_imports(modules: dict[str, str]) -> list[str]:
             own, theirs = layer(mod), layer(target)
             if own is not None and theirs is not None and theirs > own:
                 out.append(f"{mod}:{line} imports {target} (a layer above)")
-            shared = not mod.startswith(FAMILIES)
+            shared = not mod.startswith(FAMILIES) and mod not in ENTRY_POINTS
             if shared and target.startswith(FAMILIES):
                 out.append(f"{mod}:{line} imports the family module {target}")
             if mod.startswith("osil.stacking") and target.startswith("osil.particle") \

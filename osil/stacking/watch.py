@@ -101,7 +101,7 @@ def shipped_policy(method: str = "dagger", scale: str = "small"):
             f"no shipped {method!r} policy for scale {scale!r} in {folder}"
             + (f" (shipped: {', '.join(have)})" if have else " (none is shipped there)")
             + "; run notebooks/03_stacking.ipynb at that scale, which trains and ships them")
-    payload = torch.load(io.BytesIO(shipped._read_shipped(path)), map_location="cpu",
+    payload = torch.load(io.BytesIO(shipped.read_shipped(path)), map_location="cpu",
                          weights_only=False)
     nc = {k: tuple(v) if isinstance(v, list) else v
           for k, v in payload["meta"]["net_config"].items()}
@@ -117,14 +117,14 @@ def demonstrate(layout: str, seed: int, noise_std: float, frames: tuple[int, int
     ``frames = (height, width)``, its rendered frames (one before every step and one after the
     last; else an empty list)."""
     from osil.stacking.data.dataset import Labelling, episode_to_demo
-    from osil.stacking.reports.watching import _Shooter
+    from osil.stacking.reports.watching import Shooter
     from osil.stacking.world.demonstrator import ScriptedPolicy, run_episode
     from osil.stacking.world.task import load
 
     rng = np.random.default_rng(seed_for(seed, "watch", "demonstration"))
     env = load(layout, seed=rng)
     scripted = ScriptedPolicy.for_env(env, noise_std=noise_std, rng=rng)
-    shoot = _Shooter(env, "front", *frames, True) if frames else None
+    shoot = Shooter(env, "front", *frames, True) if frames else None
     try:
         for _ in range(MAX_DEMO_ATTEMPTS):
             shots: list[np.ndarray] = []

@@ -65,7 +65,7 @@ def shipped_dir(scale: str) -> Path:
     return repo_root() / "policies" / "stacking" / scale
 
 
-def _read_shipped(path: Path) -> bytes:
+def read_shipped(path: Path) -> bytes:
     """The bytes of a shipped checked file; a damaged one is refused with how to restore it."""
     try:
         return read_checked(path)
@@ -142,7 +142,7 @@ def load_policy(cfg: StackingConfig | Run, method: str, scale: str | None = None
         if verbose:
             print(f"{method}: not in the cache, and {why}")
         return None
-    payload = torch.load(io.BytesIO(_read_shipped(path)), map_location="cpu",
+    payload = torch.load(io.BytesIO(read_shipped(path)), map_location="cpu",
                          weights_only=False)
     meta = run.model_meta(method, r)
     if payload.get("meta") != meta:

@@ -64,7 +64,7 @@ class _Watcher(lockstep.EpisodeObserver):
         self.frames: list[np.ndarray] = []
 
     def begin(self, slot, e, env):
-        self.shoot = _Shooter(env, *self.view)
+        self.shoot = Shooter(env, *self.view)
 
     def before_act(self, slots, envs):
         if self.render:
@@ -120,7 +120,7 @@ def label_block_letters(env, img: np.ndarray, camera: str = "front", cam=None) -
     return np.asarray(out)
 
 
-class _Shooter:
+class Shooter:
     """Renders ``env`` from ``camera`` (the blocks lettered when ``letters``), one camera
     for the whole episode."""
 
@@ -190,7 +190,7 @@ def replay_demonstration(cfg: StackingConfig, split: str, task: str, index: int,
     env = load(shard["layout"], seed=rng)
     scripted = ScriptedPolicy.for_env(env, noise_std=shard["noise_std"], rng=rng)
     frames: list[np.ndarray] = []
-    shoot = _Shooter(env, camera, height, width, label_blocks)
+    shoot = Shooter(env, camera, height, width, label_blocks)
     successes = attempts = 0
     while True:
         if attempts >= shard["max_attempts"]:
