@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pandas as pd
 import pytest
@@ -488,6 +490,12 @@ def _check_workload(cfg, res):
         cols = [c for c in h.columns if c.startswith("stage") and c.endswith("_episodes")]
         assert h[cols].fillna(0).to_numpy().sum() == w.loc[
             ("stage-wise", stem, "one-stage episodes"), "count"], m
+        probe = [c for c in h.columns if re.fullmatch(r"probe_(train|test)\d+_episodes", c)]
+        if stem == Run.of(cfg).stem("dagger") and cfg.probe_every_epochs:
+            assert probe and h[probe].fillna(0).to_numpy().sum() == w.loc[
+                ("learning curve", stem, "episodes"), "count"], m
+        else:
+            assert not probe and ("learning curve", stem, "episodes") not in w.index, m
     later = {m for m in res.trained if cfg.eval_dagger_rounds and Run.of(cfg).rounds_of(m) > 1}
     assert set(w.loc["earlier rounds"].index.get_level_values("item")
                if "earlier rounds" in w.index else []) == later

@@ -18,12 +18,15 @@ from osil.stacking.reports import ensembles
 from osil.stacking.world.layouts import Layout
 
 
-def _stagewise_points(cfg: StackingConfig, iterations: int) -> int:
+def _stagewise_points(cfg: StackingConfig, iterations: int, every: int | None = None) -> int:
     """Stage-wise evaluation points in one ``Trainer.fit(iterations)`` (a history row at every
-    epoch end and at the last iteration; a point where the row's epoch is a multiple)."""
-    if not cfg.stagewise_every_epochs or iterations <= 0:
+    epoch end and at the last iteration; a point where the row's epoch is a multiple of
+    ``every``, default ``stagewise_every_epochs``; the learning-curve probe counts the same
+    way with ``probe_every_epochs``)."""
+    every = cfg.stagewise_every_epochs if every is None else every
+    if not every or iterations <= 0:
         return 0
-    ipe, every = cfg.iterations_per_epoch, max(1, cfg.stagewise_every_epochs)
+    ipe, every = cfg.iterations_per_epoch, max(1, every)
     ends = list(range(ipe, iterations + 1, ipe))
     if not ends or ends[-1] != iterations:
         ends.append(iterations)
@@ -41,7 +44,8 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
     observation-action samples, BC and every DAgger round), ``dagger rollouts`` (full episodes
     rolled out and labelled), ``stage-wise`` (one-stage episodes of the Figure 7 points),
     ``evaluation`` (full episodes per method, and ``demo``), ``earlier rounds`` (full episodes
-    of the by-round evaluations).
+    of the by-round evaluations), ``learning curve`` (the full episodes of the probe points of
+    the full-demonstration run, ``probe_every_epochs``).
     """
     from osil.stacking.data.dataset import task_name
     from osil.stacking.world.task import STEPS_PER_STAGE
@@ -86,6 +90,16 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
                   *full(rounds * cfg.dagger_episodes_per_task, train_stages, len(train))),
                  ("stage-wise", stem, one_stage, "one-stage episodes",
                   one_stage * sps)]
+    full_stem = run.stem("dagger")
+    if cfg.probe_every_epochs and full_stem in runs:
+        cells: dict = {}
+        for t, sp in split_of.items():
+            cells.setdefault((sp, stages_of[t]), 0)
+        per_cell = cfg.probe_episodes_per_cell
+        its = [cfg.bc_iterations] + [cfg.dagger_iterations] * runs[full_stem]
+        points = sum(_stagewise_points(cfg, n, cfg.probe_every_epochs) for n in its)
+        rows.append(("learning curve", full_stem, points * per_cell * len(cells), "episodes",
+                     points * per_cell * sum(st for _, st in cells) * sps))
     count, unit, steps = evaluated(
         cfg.round_eval_episodes_per_task or cfg.eval_episodes_per_task,
         cfg.round_eval_min_episodes_per_cell)
