@@ -170,18 +170,21 @@ def plot_ensembles(data: pd.DataFrame, ax=None, paper: bool = True):
     from osil import reference
 
     table = ensemble_figure_table(data) if "episode" in data.columns else data
-    ax = ax or plt.subplots(figsize=(7, 3.6))[1]
+    ax = ax or plt.subplots(figsize=(9.5, 3.8))[1]
     sizes = sorted(table.index.get_level_values("copies").unique())
     from osil.plotting import qualitative_colours
 
     colours = qualitative_colours(len(sizes))
     for i, k in enumerate(sizes):
         t = table.xs(k, level="copies")
-        _errorbar(ax, t.index, t, f"{k} ours", colours[i], offset=0.06 * (i - len(sizes) / 2))
+        # each size in a column of its own, ours and the paper's in it: the paper's sizes are
+        # within a few points of each other, so their markers would hide one another otherwise
+        offset = 0.13 * (i - (len(sizes) - 1) / 2)
+        _errorbar(ax, t.index, t, f"{k} ours", colours[i], offset=offset)
         if paper and k in reference.TABLE_5.columns:
             ref = reference.TABLE_5[k].reindex(t.index)
-            ax.plot(ref.index, ref.to_numpy(), "D", mfc="none", color=colours[i], ms=6,
-                    label=f"{k} paper")
+            ax.plot(ref.index + offset, ref.to_numpy(), "D", mfc="none", color=colours[i],
+                    ms=4.5, mew=1.2, label=f"{k} paper")
     n = table["episodes"].groupby(level="stages").first().astype(int)
     ax.set_xticks(list(n.index), [f"{s}\n(n={c})" for s, c in n.items()])
     ax.set(xlabel="number of stages (episodes per size)", ylabel="success (%)",
