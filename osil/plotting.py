@@ -238,6 +238,11 @@ def plot_learning_curves(table: pd.DataFrame, cols: int = 3, xlabel: str = "epoc
                           & (table["split"] == split)].sort_values("epoch")
                 ax.plot(g["epoch"], 100 * g["smoothed"], color=colours[arch], ls=ls,
                         lw=widths[arch], alpha=0.9)
+                if len(g):  # where its training ended (the architectures train for different
+                    # budgets), so that a line under another still shows its end
+                    ax.plot(g["epoch"].iloc[-1:], 100 * g["smoothed"].iloc[-1:],
+                            marker="o" if split == "test" else "s", ms=2 + 2.5 * widths[arch],
+                            mfc="white", color=colours[arch], ls="none", zorder=4)
         ax.set_title(f"N = {n}")
         ax.set_ylim(-3, 105)
         ax.grid(alpha=0.3)
@@ -247,8 +252,10 @@ def plot_learning_curves(table: pd.DataFrame, cols: int = 3, xlabel: str = "epoc
         ax.set_xlabel(xlabel)
     for ax in list(axes.flat)[len(ns):]:
         ax.axis("off")
-    handles = [Line2D([], [], color=colours[a], lw=widths[a]) for a in archs]
-    labels = [name[a] for a in archs]
+    handles = [Line2D([], [], color=colours[a], lw=widths[a], marker="o", mfc="white")
+               for a in archs]
+    last = table.groupby("architecture")["epoch"].max()
+    labels = [f"{name[a]} (trained {int(last[a])} {xlabel}s; marker: its end)" for a in archs]
     handles += [Line2D([], [], color="0.3", ls=":", lw=1.6),
                 Line2D([], [], color="0.3", ls="-", lw=1.6)]
     labels += ["training (seen demonstrations and starts)", "test (unseen)"]
