@@ -307,7 +307,7 @@ def test_the_budget_table_finds_the_first_point_whose_interval_reaches_the_paper
     assert table.loc[(4, "train"), "reaches_paper_at"] == 300
     assert table.loc[(4, "train"), "minutes_to_paper"] == 3.0
     assert pd.isna(table.loc[(4, "test"), "reaches_paper_at"])
-    assert table.loc[(4, "test"), "ours_%"] == 40.0
+    assert table.loc[(4, "test"), "curve_%"] == 40.0
 
 
 # ------------------------------------------------------------------------------ comparisons

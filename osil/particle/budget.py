@@ -99,7 +99,8 @@ def curves(histories: Mapping[tuple[str, int], pd.DataFrame], episodes: int) -> 
 def budget_table(curve: pd.DataFrame, paper: Mapping[str, pd.DataFrame],
                  architecture: str = "plain_lstm") -> pd.DataFrame:
     """Per (N, split): the paper's success (``paper[split]``: a Table 1/2 frame, percent), ours at
-    the last curve point (percent, interval, episodes), and the first curve point whose 95%
+    the last curve point (``curve_%``, its interval and episodes: the curve's own episodes, not
+    the final evaluation's that the Table 1-2 rows report), and the first curve point whose 95%
     interval reaches the paper's number (``reaches_paper_at``: iterations, and the optimisation
     minutes spent until then; empty when no point does)."""
     rows = []
@@ -111,9 +112,9 @@ def budget_table(curve: pd.DataFrame, paper: Mapping[str, pd.DataFrame],
         hit = g[100 * g["ci_high"] >= target]
         rows.append({
             "landmarks": int(n), "split": split, "paper_%": target,
-            "ours_%": round(100 * last["success"], 1),
-            "ours_95%_interval": f"[{100 * last['ci_low']:.1f}, {100 * last['ci_high']:.1f}]",
-            "episodes": int(last["episodes"]), "iterations": int(last["iteration"]),
+            "curve_%": round(100 * last["success"], 1),
+            "curve_95%_interval": f"[{100 * last['ci_low']:.1f}, {100 * last['ci_high']:.1f}]",
+            "curve_episodes": int(last["episodes"]), "iterations": int(last["iteration"]),
             "reaches_paper_at": int(hit["iteration"].iloc[0]) if len(hit) else None,
             "minutes_to_paper": (round(hit["train_seconds"].iloc[0] / 60, 1)
                                  if len(hit) else None),
