@@ -21,12 +21,15 @@ $(VENV)/.installed: environment.lock pyproject.toml
 venv: $(VENV)/.installed
 
 # Regenerate every figure and table at $(SCALE) (default: small): runs the notebooks in order.
+# The executed copies of a run that writes figures/ go to notebooks/executed/ (committed with
+# the figures, for readers); a ci run's to scratch/executed/.
+EXECUTED ?= $(if $(filter ci,$(SCALE)),scratch/executed,notebooks/executed)
 figures: $(VENV)/.installed
-	@mkdir -p scratch/executed
+	@mkdir -p $(EXECUTED)
 	@for nb in $(NOTEBOOKS); do \
 		echo "== $$nb (scale=$(SCALE))"; \
 		MUJOCO_GL=$${MUJOCO_GL:-egl} $(VENV)/bin/papermill --cwd notebooks "$$nb" \
-			"scratch/executed/$$(basename $$nb)" -p scale $(SCALE) || exit 1; \
+			"$(EXECUTED)/$$(basename $$nb)" -p scale $(SCALE) || exit 1; \
 	done
 
 # The test suite (unit tests, and every notebook at ci scale through papermill).
