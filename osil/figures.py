@@ -134,11 +134,11 @@ class Outputs:
         """Save a matplotlib figure as ``<name>.png`` and ``<name>.pdf``."""
         import io
 
-        if self.smoke and not getattr(fig, "_osil_smoke_mark", False):  # shown, saved, marked
-            fig._osil_smoke_mark = True
-            fig.text(0.5, 1.0, "ci SMOKE RUN: not a result", ha="center", va="bottom",
-                     color="#b00", fontsize=12, fontweight="bold")
         if self.smoke:
+            if not getattr(fig, "_osil_smoke_mark", False):  # shown, saved, marked once
+                fig._osil_smoke_mark = True
+                fig.text(0.5, 1.0, "ci SMOKE RUN: not a result", ha="center", va="bottom",
+                         color="#b00", fontsize=12, fontweight="bold")
             print(f"{name}: {SMOKE_NOTE}")
         paths = []
         for ext in ("png", "pdf"):

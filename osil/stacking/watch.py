@@ -24,7 +24,6 @@ policies): the card says which run and commit made them, and :class:`Watched` ca
 from __future__ import annotations
 
 import argparse
-import io
 import sys
 import time
 from dataclasses import dataclass, field
@@ -33,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from osil.config import load_config, seed_for
-from osil.stacking.methods import METHODS
+from osil.stacking.methods import METHODS, check_method
 
 # A demonstration that fails is retried from a new initial state (as collection does); the
 # noisy demonstrator succeeds on nearly every attempt, so this many failures mean a layout it
@@ -70,6 +69,11 @@ class PolicyNotShipped(FileNotFoundError):
     """No shipped policy for this method and scale."""
 
 
+# What a bad layout, method or seed, a missing policy or missing rendering raises: reported to
+# the user as a message (command line, widget), not a traceback.
+USER_ERRORS = (ValueError, TypeError, PolicyNotShipped, RuntimeError)
+
+
 def _parse_layout(layout: str):
     from osil.stacking.world.layouts import Layout, LayoutError
 
@@ -85,13 +89,10 @@ def shipped_policy(method: str = "dagger", scale: str = "small"):
     """``(net, card)``: the shipped network of ``method`` for ``scale`` (acting weights, in
     eval mode) and the card of the run that trained it. :class:`PolicyNotShipped` when there
     is none, saying which there are."""
-    import torch
-
     from osil.stacking.learning import shipped
     from osil.stacking.learning.network import StackingNetConfig, StackingPolicyNet
 
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}: choose one of {', '.join(METHODS)}")
+    check_method(method)
     folder = shipped.shipped_dir(scale)
     card = shipped.card(scale)
     path = folder / f"{method}.pt"
@@ -101,8 +102,7 @@ def shipped_policy(method: str = "dagger", scale: str = "small"):
             f"no shipped {method!r} policy for scale {scale!r} in {folder}"
             + (f" (shipped: {', '.join(have)})" if have else " (none is shipped there)")
             + "; run notebooks/03_stacking.ipynb at that scale, which trains and ships them")
-    payload = torch.load(io.BytesIO(shipped.read_shipped(path)), map_location="cpu",
-                         weights_only=False)
+    payload = shipped.read_payload(path)
     nc = {k: tuple(v) if isinstance(v, list) else v
           for k, v in payload["meta"]["net_config"].items()}
     net = StackingPolicyNet(StackingNetConfig(**nc))
@@ -209,14 +209,14 @@ def widget(layout: str = "ab cde fg hij", method: str = "dagger", seed: int = 0,
     import ipywidgets as widgets
     from IPython.display import Image, Video, display
 
-    layout_box = widgets.Text(value=layout, description="layout",
-                              placeholder="towers top block first, e.g. ab cde")
     from osil.stacking.learning import shipped
 
     card = shipped.card(scale)
     if card is None:
         raise PolicyNotShipped(f"no policies are shipped for scale {scale!r} "
                                f"({shipped.shipped_dir(scale)}): nothing to watch")
+    layout_box = widgets.Text(value=layout, description="layout",
+                              placeholder="towers top block first, e.g. ab cde")
     methods = sorted(card["methods"], key=lambda m: (m != "dagger", m))
     method_box = widgets.Dropdown(options=methods, value=method if method in methods
                                   else methods[0], description="policy")
@@ -235,7 +235,7 @@ def widget(layout: str = "ab cde fg hij", method: str = "dagger", seed: int = 0,
                 result = watch(layout_box.value, method_box.value, int(seed_box.value),
                                scale=scale, height=height,
                                out=folder / f"watch_{len(list(folder.iterdir()))}.mp4")
-            except (ValueError, TypeError, PolicyNotShipped, RuntimeError) as e:
+            except USER_ERRORS as e:
                 shown.clear_output()
                 print(f"error: {e}")
                 return
@@ -276,12 +276,12 @@ def main(argv=None) -> int:
     try:
         result = watch(args.layout, args.method, args.seed, scale=args.scale, out=args.out,
                        height=args.height, video=not args.no_video)
-    except (ValueError, TypeError, PolicyNotShipped, RuntimeError) as e:
+    except USER_ERRORS as e:
         print(f"osil watch: error: {e}", file=sys.stderr)
         return 2
     print(result)
     return 0
 
 
-__all__ = ["MAX_DEMO_ATTEMPTS", "PolicyNotShipped", "Watched", "demonstrate", "main",
+__all__ = ["MAX_DEMO_ATTEMPTS", "PolicyNotShipped", "USER_ERRORS", "Watched", "demonstrate", "main",
            "shipped_policy", "watch", "widget"]

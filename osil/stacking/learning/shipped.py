@@ -73,6 +73,12 @@ def read_shipped(path: Path) -> bytes:
         raise CorruptFileError(path, exc.reason, _RESTORE) from None
 
 
+def read_payload(path: Path) -> dict:
+    """The checked contents of a shipped ``<method>.pt`` (``meta``, ``run_key``, ``state``,
+    ``iteration``); a damaged file is refused (:func:`read_shipped`)."""
+    return torch.load(io.BytesIO(read_shipped(path)), map_location="cpu", weights_only=False)
+
+
 def _differences(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
     """The keys (dotted) where two nested dicts differ."""
     out = []
@@ -142,8 +148,7 @@ def load_policy(cfg: StackingConfig | Run, method: str, scale: str | None = None
         if verbose:
             print(f"{method}: not in the cache, and {why}")
         return None
-    payload = torch.load(io.BytesIO(read_shipped(path)), map_location="cpu",
-                         weights_only=False)
+    payload = read_payload(path)
     meta = run.model_meta(method, r)
     if payload.get("meta") != meta:
         raise ValueError(f"{path} holds a policy for {payload.get('meta')}, not {meta}: the "

@@ -263,13 +263,8 @@ def _title(watched: Watched, what: str, shown: int) -> str:
     stall = (f"; steps {shown}-{steps} not shown: a stall, nothing moved" if shown < steps
              else "")
     return (f"{what}, {row['layout']}\n{outcome} after {steps} steps, "
-            f"{row['stages_completed']} of {_stages(row)} stages done{stall}")
-
-
-def _stages(row) -> int:
-    from osil.stacking.data.dataset import layout_of
-
-    return layout_of(row["task"] if "task" in row else row["layout"].replace(" ", "_")).num_stages
+            f"{row['stages_completed']} of {layout_of(row['task']).num_stages} stages "
+            f"done{stall}")
 
 
 def plot_block_attention(watched: Watched, axes=None, copy: int = 0):
@@ -281,10 +276,10 @@ def plot_block_attention(watched: Watched, axes=None, copy: int = 0):
 
     w = watched.attention["final"][:, copy]  # (steps, 2, H, N)
     steps, Q, H, N = w.shape
-    shown = min(steps, shown_steps(watched))
+    shown = shown_steps(watched)
     if axes is None:
-        fig, axes = plt.subplots(Q * H, 1, figsize=(11, 1.3 * Q * H + 0.9), sharex=True,
-                                 squeeze=False, layout="constrained")
+        _, axes = plt.subplots(Q * H, 1, figsize=(11, 1.3 * Q * H + 0.9), sharex=True,
+                               squeeze=False, layout="constrained")
         axes = axes[:, 0]
     letters = [chr(97 + i) for i in range(N)]
     for i, ax in enumerate(axes):
@@ -317,8 +312,8 @@ def plot_demo_attention(watched: Watched, axes=None, copy: int = 0):
     real = frames[frames >= 0]
     shown = shown_steps(watched)
     if axes is None:
-        fig, axes = plt.subplots(len(names) * H, 1, figsize=(11, 1.6 * len(names) * H + 0.9),
-                                 sharex=True, squeeze=False, layout="constrained")
+        _, axes = plt.subplots(len(names) * H, 1, figsize=(11, 1.6 * len(names) * H + 0.9),
+                               sharex=True, squeeze=False, layout="constrained")
         axes = axes[:, 0]
     # the embedded frame index at which each demonstration stage ends
     ends = [int(np.searchsorted(real, e, side="right")) for e in watched.demo_stage_ends]

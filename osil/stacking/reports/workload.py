@@ -92,9 +92,7 @@ def workload(cfg: StackingConfig, methods: Sequence[str] | None = None) -> pd.Da
                   one_stage * sps)]
     full_stem = run.stem("dagger")
     if cfg.probe_every_epochs and full_stem in runs:
-        cells: dict = {}
-        for t, sp in split_of.items():
-            cells.setdefault((sp, stages_of[t]), 0)
+        cells = {(sp, stages_of[t]) for t, sp in split_of.items()}  # (split, stages)
         per_cell = cfg.probe_episodes_per_cell
         its = [cfg.bc_iterations] + [cfg.dagger_iterations] * runs[full_stem]
         points = sum(_stagewise_points(cfg, n, cfg.probe_every_epochs) for n in its)
