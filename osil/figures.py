@@ -23,16 +23,17 @@ import subprocess
 from pathlib import Path
 from typing import Any
 
-from osil.io import atomic_write_bytes, atomic_write_text, repo_root
+from osil.io import atomic_write_bytes, atomic_write_text, env_path, repo_root
 
 MANIFEST = "manifest.json"
 
 
 def figures_dir(scale: str) -> Path:
-    """Where a run at ``scale`` writes: ``figures/`` unless ``ci`` (or overridden by env)."""
-    override = os.environ.get("OSIL_FIGURES_DIR")
+    """Where a run at ``scale`` writes: ``$OSIL_FIGURES_DIR`` (a relative path from the
+    repository root), else ``figures/``, or ``scratch/figures-ci`` at ``ci``."""
+    override = env_path("OSIL_FIGURES_DIR")
     if override:
-        return Path(override)
+        return override
     if scale == "ci":
         return repo_root() / "scratch" / "figures-ci"
     return repo_root() / "figures"

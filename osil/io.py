@@ -34,9 +34,22 @@ def repo_root() -> Path:
     return Path.cwd()
 
 
+def env_path(name: str) -> Path | None:
+    """The folder an environment variable names, or None if it is unset or empty. A relative
+    path is taken from the repository root, not from the working directory: notebooks run with
+    their kernel in ``notebooks/`` (papermill ``--cwd notebooks``, JupyterLab), and a relative
+    ``OSIL_CACHE_DIR=mycache`` must name one folder for them and for scripts alike."""
+    value = os.environ.get(name)
+    if not value:
+        return None
+    path = Path(value).expanduser()
+    return path if path.is_absolute() else repo_root() / path
+
+
 def cache_dir() -> Path:
-    """Where datasets and checkpoints are cached: ``$OSIL_CACHE_DIR`` or ``<repo>/cache``."""
-    path = Path(os.environ.get("OSIL_CACHE_DIR") or repo_root() / "cache")
+    """Where datasets and checkpoints are cached: ``$OSIL_CACHE_DIR`` (a relative path from the
+    repository root) or ``<repo>/cache``."""
+    path = env_path("OSIL_CACHE_DIR") or repo_root() / "cache"
     path.mkdir(parents=True, exist_ok=True)
     return path
 

@@ -170,6 +170,25 @@ def test_ci_scale_never_writes_figures(monkeypatch):
     assert figures_dir("small") == repo_root() / "figures"
 
 
+def test_relative_cache_and_figures_dirs_are_taken_from_the_repository_root(tmp_path,
+                                                                          monkeypatch):
+    """A notebook's kernel runs in ``notebooks/``: a relative OSIL_CACHE_DIR or OSIL_FIGURES_DIR
+    still names the folder under the repository root, wherever the process runs."""
+    from osil.io import cache_dir
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("OSIL_FIGURES_DIR", "scratch/figures-try")
+    assert figures_dir("small") == repo_root() / "scratch" / "figures-try"
+    monkeypatch.setenv("OSIL_FIGURES_DIR", str(tmp_path / "abs"))
+    assert figures_dir("ci") == tmp_path / "abs"
+    monkeypatch.setenv("OSIL_CACHE_DIR", "scratch/cache-try")
+    try:
+        assert cache_dir() == repo_root() / "scratch" / "cache-try"
+    finally:
+        (repo_root() / "scratch" / "cache-try").rmdir()
+    assert not (tmp_path / "scratch").exists()
+
+
 def test_reference_tables_cover_the_paper():
     assert set(reference.TABLES) == set(range(1, 12))
     assert list(reference.table(2).index) == list(range(2, 11))
