@@ -13,7 +13,8 @@ drawn from the same generator seed for every checkpoint, on three sets of demons
 * held-out demonstrations of the training tasks (new demonstrations, same tasks);
 * held-out demonstrations of the test tasks (tasks never trained on).
 
-Printed with the standard error over batches. Held-out loss well above the training loss means
+Printed with the standard error over batches and, for the discrete head, the share of
+observations whose greedy action is the label's grid point in every dimension. Held-out loss well above the training loss means
 more data (or regularisation) should come before more iterations; held-out loss equal to it
 and falling from round to round means the policy underfits, and more training pays. Only loss
 is measured here, not success.
@@ -30,6 +31,15 @@ from osil.config import load_config
 from osil.stacking.learning.policy import PairSampler, loss_fn, make_batch_fn
 from osil.stacking.learning.runs import Run
 from osil.stacking.learning.training import load_data, load_policy
+
+
+def greedy_is_label(net, batch) -> torch.Tensor:
+    """(B_obs,) bool: the discrete head's greedy bin equals the label's bin in every dimension
+    (the same forward as ``policy.loss_fn``, its temporal dropout drawn from the batch's seed)."""
+    g = torch.Generator().manual_seed(batch.seed)
+    out = net(batch.demo, batch.obs, batch.demo_index, generator=g,
+              stage_ends=batch.stage_ends)  # (B_obs, A, max_bins)
+    return (out.argmax(-1) == net.action_to_bins(batch.target)).all(-1)
 
 
 def main() -> None:
@@ -64,10 +74,17 @@ def main() -> None:
             batch_fn = make_batch_fn(PairSampler(demos, cfg.batch_tasks, cfg.pairs_per_demo,
                                                  grouping=cfg.batch_grouping))
             rng = np.random.default_rng(args.seed)
+            losses, hits, n = [], 0, 0
             with torch.no_grad():
-                losses = np.array([float(loss_fn(net, batch_fn(rng)))
-                                   for _ in range(args.batches)])
-            cells.append(f"{losses.mean():.3f} +- {losses.std() / np.sqrt(len(losses)):.3f}")
+                for _ in range(args.batches):
+                    batch = batch_fn(rng)
+                    losses.append(float(loss_fn(net, batch)))
+                    if net.config.action_head == "discrete":
+                        right = greedy_is_label(net, batch)  # (B_obs,) bool
+                        hits, n = hits + int(right.sum()), n + len(right)
+            losses = np.array(losses)
+            cell = f"{losses.mean():.3f} +- {losses.std() / np.sqrt(len(losses)):.3f}"
+            cells.append(cell + (f" ({hits / n:.1%} of {n} labels)" if n else ""))
         print(" | ".join([str(r)] + cells), flush=True)
 
 
