@@ -30,7 +30,6 @@ import numpy as np
 
 from osil.config import load_config, seed_for
 from osil.stacking.learning import evaluation, lockstep
-from osil.stacking.learning.runs import Run
 from osil.stacking.learning.training import load_data, load_policy
 
 # The state an integration step reads, without the time (which always advances).

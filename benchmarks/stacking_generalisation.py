@@ -14,10 +14,10 @@ drawn from the same generator seed for every checkpoint, on three sets of demons
 * held-out demonstrations of the test tasks (tasks never trained on).
 
 Printed with the standard error over batches and, for the discrete head, the share of
-observations whose greedy action is the label's grid point in every dimension. Held-out loss well above the training loss means
-more data (or regularisation) should come before more iterations; held-out loss equal to it
-and falling from round to round means the policy underfits, and more training pays. Only loss
-is measured here, not success.
+observations whose greedy action is the label's grid point in every dimension. Held-out loss
+well above the training loss means more data (or regularisation) should come before more
+iterations; held-out loss equal to it and falling from round to round means the policy
+underfits, and more training pays. Only loss is measured here, not success.
 """
 
 from __future__ import annotations
