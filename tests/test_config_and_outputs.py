@@ -164,6 +164,19 @@ def test_committed_manifest_lists_exactly_the_committed_files():
     assert files - {"manifest.json"} == set(manifest)
 
 
+def test_every_committed_learned_result_comes_from_the_shipped_policies():
+    """No two learned figures or tables in ``figures/`` come from different policies: every
+    file of notebooks 03 and 04 names the one set of policies shipped for ``small``."""
+    from osil.figures import policies_of
+    from osil.stacking.learning import shipped
+
+    manifest = json.loads((repo_root() / "figures" / "manifest.json").read_text())
+    card = shipped.card("small")
+    assert card is not None and card.get("run"), "policies/stacking/small ships no card run"
+    behind = policies_of(manifest)
+    assert list(behind) == [card["run"]], {k: v[:3] for k, v in behind.items()}
+
+
 def test_ci_scale_never_writes_figures(monkeypatch):
     monkeypatch.delenv("OSIL_FIGURES_DIR")
     assert figures_dir("ci") != repo_root() / "figures"

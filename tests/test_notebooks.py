@@ -126,3 +126,30 @@ def test_every_notebook_carries_the_kernel_metadata_jupyterlab_writes(path: Path
     want = dict(IPythonKernel.language_info)
     assert info.pop("version").split(".")[:2] == want.pop("version").split(".")[:2], path.name
     assert info == want, path.name
+
+
+EXECUTED = repo_root() / "notebooks" / "executed"
+# The notebooks whose executed copies ship for readers: the run behind the learned figures.
+SHIPPED_EXECUTED = ("03_stacking.ipynb", "04_ensembles_failures.ipynb")
+
+
+def test_the_executed_copies_are_the_committed_notebooks_run_at_small():
+    """``notebooks/executed/`` holds notebooks 03 and 04 as the run behind ``figures/`` executed
+    them: the same code cells as the source notebooks (papermill's injected parameters apart),
+    every code cell run, no error, at ``small``; each source's first cell links its copy."""
+    import nbformat
+
+    assert sorted(p.name for p in EXECUTED.glob("*.ipynb")) == sorted(SHIPPED_EXECUTED)
+    for name in SHIPPED_EXECUTED:
+        source = nbformat.read(repo_root() / "notebooks" / name, as_version=4)
+        run = nbformat.read(EXECUTED / name, as_version=4)
+        assert f"(executed/{name})" in source.cells[0].source, name
+        injected = [c for c in run.cells if "injected-parameters" in c.metadata.get("tags", [])]
+        assert len(injected) == 1 and 'scale = "small"' in injected[0].source, name
+        code = [c for c in run.cells if c.cell_type == "code" and c not in injected]
+        assert [c.source for c in code] == \
+            [c.source for c in source.cells if c.cell_type == "code"], \
+            f"{name}: rerun the notebook (make figures) so its executed copy matches the source"
+        for cell in code:
+            assert cell.execution_count is not None, (name, cell.source[:60])
+            assert not [o for o in cell.outputs if o.output_type == "error"], name
