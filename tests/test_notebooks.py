@@ -134,16 +134,19 @@ SHIPPED_EXECUTED = ("03_stacking.ipynb", "04_ensembles_failures.ipynb")
 
 
 def test_the_executed_copies_are_the_committed_notebooks_run_at_small():
-    """``notebooks/executed/`` holds notebooks 03 and 04 as the run behind ``figures/`` executed
-    them: the same code cells as the source notebooks (papermill's injected parameters apart),
-    every code cell run, no error, at ``small``; each source's first cell links its copy."""
+    """``notebooks/executed/`` holds notebooks 03 and 04 (and whatever else ``make figures``
+    ran) as the run behind ``figures/`` executed them: the same code cells as the source
+    notebooks (papermill's injected parameters apart), every code cell run, no error, at
+    ``small``; the first cell of 03's and 04's sources links its copy."""
     import nbformat
 
-    assert sorted(p.name for p in EXECUTED.glob("*.ipynb")) == sorted(SHIPPED_EXECUTED)
-    for name in SHIPPED_EXECUTED:
+    present = sorted(p.name for p in EXECUTED.glob("*.ipynb"))
+    assert set(SHIPPED_EXECUTED) <= set(present), present
+    for name in present:
         source = nbformat.read(repo_root() / "notebooks" / name, as_version=4)
         run = nbformat.read(EXECUTED / name, as_version=4)
-        assert f"(executed/{name})" in source.cells[0].source, name
+        if name in SHIPPED_EXECUTED:
+            assert f"(executed/{name})" in source.cells[0].source, name
         injected = [c for c in run.cells if "injected-parameters" in c.metadata.get("tags", [])]
         assert len(injected) == 1 and 'scale = "small"' in injected[0].source, name
         code = [c for c in run.cells if c.cell_type == "code" and c not in injected]
