@@ -196,18 +196,29 @@ def check_open_close(browser: Browser, lab: Lab, notebook: Path) -> dict:
 
 def check_executed(browser: Browser, lab: Lab, notebook: Path, out: Path,
                    anchor: str) -> dict:
-    """Open an executed notebook (no kernel runs a cell) and screenshot the output under the
-    heading that contains ``anchor``."""
+    """Open an executed notebook (no kernel runs a cell), scroll to the level-2 or -3 heading
+    that contains ``anchor`` and screenshot the outputs there."""
     browser.open(lab.url(notebook.relative_to(ROOT).as_posix()))
     browser.wait("document.querySelectorAll('.jp-OutputArea-output').length > 0", 60,
                  f"outputs of {notebook.name}")
+    # JupyterLab renders only the cells near the viewport (its windowing): scroll to the
+    # heading as a reader would, then count what is on the page there
+    index = browser.js(
+        f"{_NB}.content.widgets.findIndex(c => c.model.type === 'markdown' && "
+        "c.model.sharedModel.getSource().split('\\n').some(l => /^#{2,3} /.test(l) && "
+        f"l.includes({json.dumps(anchor)})))")
+    found = index is not None and index >= 0
+    if found:
+        browser.js(f"(() => {{ const nb = {_NB}.content; nb.activeCellIndex = {index};"
+                   f" nb.scrollToItem({index}, 'start'); return true; }})()")
+        try:
+            browser.wait("document.querySelectorAll('.jp-OutputArea-output img').length > 0",
+                         30, f"a figure under {anchor!r} in {notebook.name}")
+        except TimeoutError:
+            pass
+        time.sleep(2)
     images = browser.js("document.querySelectorAll('.jp-OutputArea-output img').length")
     tables = browser.js("document.querySelectorAll('.jp-OutputArea-output table').length")
-    found = browser.js(
-        "(() => { const h = [...document.querySelectorAll('.jp-MarkdownOutput h2, "
-        f".jp-MarkdownOutput h3')].find(e => e.textContent.includes({json.dumps(anchor)}));"
-        " if (!h) return false; h.scrollIntoView(); return true; })()")
-    time.sleep(2)
     shot = out / f"{notebook.stem}_executed.png"
     browser.screenshot(shot)
     return {"notebook": notebook.name, "images": images, "tables": tables,
