@@ -79,13 +79,13 @@ def read_payload(path: Path) -> dict:
     return torch.load(io.BytesIO(read_shipped(path)), map_location="cpu", weights_only=False)
 
 
-def _differences(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
+def key_differences(a: Mapping, b: Mapping, prefix: str = "") -> list[str]:
     """The keys (dotted) where two nested dicts differ."""
     out = []
     for k in sorted(set(a) | set(b), key=str):
         x, y = a.get(k), b.get(k)
         if isinstance(x, Mapping) and isinstance(y, Mapping):
-            out += _differences(x, y, f"{prefix}{k}.")
+            out += key_differences(x, y, f"{prefix}{k}.")
         elif x != y:
             out.append(f"{prefix}{k}")
     return out
@@ -118,7 +118,7 @@ def why_not_shipped(cfg: StackingConfig | Run, scale: str) -> str | None:
     if c is None:
         return f"no policies are shipped for {scale!r} ({shipped_dir(scale)})"
     want = json.loads(json.dumps(run.key))
-    diff = _differences(c["run_key"], want)
+    diff = key_differences(c["run_key"], want)
     if diff:
         return (f"the policies shipped for {scale!r} were trained by another run: it differs "
                 f"in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''} (a config field, "
