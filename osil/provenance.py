@@ -154,6 +154,9 @@ UNKEYED: dict[str, str] = {
     "osil.stacking.learning.shipped": "loads committed policies after checking their run key "
                                       "(the key they were trained under) and writes them",
     "osil.stacking.learning.train": "the command line of training.train_method (keyed)",
+    "osil.stacking.learning.run_state": "copies a run's cached files between machines byte for "
+                                        "byte, checking their sha256 and the run key; computes "
+                                        "nothing",
     "osil.stacking.learning.ceiling": "the demonstrator through a head's representation, "
                                       "measured afresh by its test; never cached",
     "osil.stacking.reports.tables": "table formatting; never cached",
