@@ -224,6 +224,16 @@ class StackingConfig:
     at most 108 steps a stage (99th percentile <= 75), the scripted demonstrator's at most 73,
     and 90 would have turned 1 of 817 learned successes into a time-out while cutting 23% of
     the learned policies' steps (most of them are in episodes that time out)."""
+    freeze_stop_steps: int = 0
+    """End a learned or scripted policy's episode as the time-out it would become once it has
+    executed the same zero-motion action this many steps in a row with nothing moving (no block,
+    the gripper and its fingers by more than 1 mm over the stretch; ``osil.stacking.learning.
+    lockstep``); 0: every episode runs to its limit (the paper's evaluation). Every evaluation,
+    stage-wise point and probe uses it, never a DAgger rollout. A learned policy that fails
+    mostly stops moving and stays still to the limit, so this cuts most of an evaluation's steps;
+    it is a measured rule, not an exact one (``benchmarks/stacking_freeze_stop.py`` compares it
+    with full-length runs; docs/long_horizons.md has the measurement behind ``small``'s 20: the
+    scripted demonstrator holds still at most 4 steps in a row)."""
     eval_episodes_per_task: int = 10
     """Evaluation episodes per task, each conditioned on a different held-out demonstration
     (cycled when the task has fewer; the paper: 100)."""
@@ -299,6 +309,7 @@ class StackingConfig:
             int_field(self, name, 0)
         optional_int_field(self, "round_eval_episodes_per_task", 1, "eval_episodes_per_task")
         optional_int_field(self, "eval_steps_per_stage", 1, "the environment's STEPS_PER_STAGE")
+        int_field(self, "freeze_stop_steps", 0)
         for name in ("eval_workers", "train_workers", "batch_envs", "torch_threads"):
             int_field(self, name, 1)
         choice_field(self, "grip_loss", ("l2", "logistic"))
@@ -329,6 +340,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     #   and successes take <= 75 steps a stage in 99 of 100 (the field's docstring).
     # - learning curve: a probe point every 3 000 iterations (4 in BC, one per DAgger round),
     #   10 episodes per cell (140 a point; the pooled split intervals decide the plateau).
+    # - freeze_stop_steps 20: a policy still for 20 steps stays still (the field's docstring).
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
@@ -336,7 +348,7 @@ def _stacking_presets() -> dict[str, StackingConfig]:
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,
         train_workers=2, eval_workers=2, dropout_p=0.8,
         batch_grouping="stages", ema_decay=0.999, eval_steps_per_stage=90,
-        probe_every_epochs=30, probe_episodes_per_cell=10,
+        probe_every_epochs=30, probe_episodes_per_cell=10, freeze_stop_steps=20,
     )
     ci = dataclasses.replace(
         small, data_scale="ci", D=16, hidden=(64, 64), batch_tasks=4, pairs_per_demo=8,

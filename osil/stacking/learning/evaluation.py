@@ -218,17 +218,21 @@ def make_episodes(
     start_stages: str | int = 0,
     one_stage: bool = False,
     steps_per_stage: int | None = None,
+    freeze_steps: int = 0,
 ) -> list[dict]:
     """Episode specs: per task ``episodes_per_task`` configurations (an int, or one count per
     task), episode ``e`` conditioned on demonstration ``e mod n``. ``start_stages="all"``: one
     set per stage start ``k``. An episode's seed depends on its task, ``e`` and ``k`` only.
     ``steps_per_stage``: the time limit per stage of every episode (an int >= 1; None: the
-    environment's ``STEPS_PER_STAGE``), kept in the spec and so in its result row."""
+    environment's ``STEPS_PER_STAGE``), kept in the spec and so in its result row;
+    ``freeze_steps``: end an episode frozen for that many steps as its time-out (0: never;
+    :mod:`.lockstep`), likewise kept."""
     from osil.stacking.world.task import STEPS_PER_STAGE
     from osil.validate import check_int
 
     sps = STEPS_PER_STAGE if steps_per_stage is None else check_int(
         "steps_per_stage", steps_per_stage, min=1)
+    freeze_steps = check_int("freeze_steps", freeze_steps, min=0)
     out = []
     for task in sorted(demos):
         lay = layout_of(task)
@@ -244,7 +248,7 @@ def make_episodes(
                     "episode": e, "demo": d, "demo_slot": e % len(demos[task]),
                     "seed": seed_for(seed, task, e, k), "start_stage": k,
                     "stage": k + 1, "one_stage": bool(one_stage),
-                    "steps_per_stage": sps,
+                    "steps_per_stage": sps, "freeze_steps": freeze_steps,
                 })
     return out
 
@@ -261,7 +265,8 @@ def episodes_per_cell(tasks: Sequence[str], per_task: int, min_per_cell: int,
 
 
 def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int, seed: int,
-                       steps_per_stage: int | None = None) -> list[dict]:
+                       steps_per_stage: int | None = None, freeze_steps: int = 0
+                       ) -> list[dict]:
     """One-stage episode specs: for each stage index ``k+1``, ``per_stage`` episodes spread
     round-robin over the tasks (sorted) that have that stage; the ``j``-th episode of a task at
     that stage is :func:`make_episodes`'s episode ``j`` (same seed and demonstration)."""
@@ -276,14 +281,15 @@ def stagewise_episodes(demos: Mapping[str, Sequence[StoredDemo]], per_stage: int
             counts[key] = counts.get(key, 0) + 1
     out = []
     for ep in make_episodes(demos, per_stage, seed, start_stages="all", one_stage=True,
-                            steps_per_stage=steps_per_stage):
+                            steps_per_stage=steps_per_stage, freeze_steps=freeze_steps):
         if ep["episode"] < counts.get((ep["task"], ep["start_stage"]), 0):
             out.append(ep)
     return out
 
 
 def probe_episodes(demos: Mapping[str, Sequence[StoredDemo]], split_of: Mapping[str, str],
-                   per_cell: int, seed: int, steps_per_stage: int | None = None) -> list[dict]:
+                   per_cell: int, seed: int, steps_per_stage: int | None = None,
+                   freeze_steps: int = 0) -> list[dict]:
     """Full-task episode specs of a fixed probe: ``per_cell`` episodes per cell (split x number
     of stages), spread round-robin over the cell's tasks (sorted); the ``j``-th episode of a task
     is :func:`make_episodes`'s episode ``j`` with this ``seed`` (so, with the final evaluation's
@@ -296,7 +302,8 @@ def probe_episodes(demos: Mapping[str, Sequence[StoredDemo]], split_of: Mapping[
     for tasks in cells.values():
         for i in range(per_cell):
             counts[tasks[i % len(tasks)]] = counts.get(tasks[i % len(tasks)], 0) + 1
-    return make_episodes(demos, counts, seed, split_of, steps_per_stage=steps_per_stage)
+    return make_episodes(demos, counts, seed, split_of, steps_per_stage=steps_per_stage,
+                         freeze_steps=freeze_steps)
 
 
 def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]],
@@ -304,14 +311,14 @@ def evaluate(spec, demos: Mapping[str, Sequence[StoredDemo]],
              split_of: Mapping[str, str] | None = None, *, workers: int = 1,
              batch_envs: int = 16, progress: bool = False,
              parts_dir: str | Path | None = None,
-             steps_per_stage: int | None = None) -> pd.DataFrame:
+             steps_per_stage: int | None = None, freeze_steps: int = 0) -> pd.DataFrame:
     """Full-episode evaluation: one row per episode (task, split, stages, outcome, success, ...);
     ``episodes_per_task``: an int or one count per task (:func:`episodes_per_cell`).
     ``parts_dir``: save the episodes in parts there as they finish and resume from them
-    (:func:`run_episodes_in_parts`). ``steps_per_stage``: the time limit
-    (:func:`make_episodes`)."""
+    (:func:`run_episodes_in_parts`). ``steps_per_stage``, ``freeze_steps``: the time limit
+    and the frozen-episode stop (:func:`make_episodes`)."""
     eps = make_episodes(demos, episodes_per_task, seed, split_of,
-                        steps_per_stage=steps_per_stage)
+                        steps_per_stage=steps_per_stage, freeze_steps=freeze_steps)
     rows, stats = run_episodes_in_parts(spec, eps, parts_dir, workers=workers,
                                         batch_envs=batch_envs, progress=progress)
     df = pd.DataFrame(rows)
@@ -323,16 +330,17 @@ def evaluate_stagewise(spec, demos: Mapping[str, Sequence[StoredDemo]],
                        episodes_per_stage: int, seed: int, *, workers: int = 1,
                        batch_envs: int = 16, max_stage: int | None = None,
                        record: bool = False, per_stage: int | None = None,
-                       steps_per_stage: int | None = None) -> pd.DataFrame:
+                       steps_per_stage: int | None = None, freeze_steps: int = 0
+                       ) -> pd.DataFrame:
     """Appendix B.5: for every task and stage ``k+1`` (``k`` stackings pre-built), run one stage
     (at most ``steps_per_stage`` steps, :func:`make_episodes`) from ``episodes_per_stage``
     configurations; ``success`` = that stage completed. ``per_stage``: instead, that many
     episodes per stage index spread over the tasks (:func:`stagewise_episodes`)."""
     if per_stage:
-        eps = stagewise_episodes(demos, per_stage, seed, steps_per_stage)
+        eps = stagewise_episodes(demos, per_stage, seed, steps_per_stage, freeze_steps)
     else:
         eps = make_episodes(demos, episodes_per_stage, seed, start_stages="all", one_stage=True,
-                            steps_per_stage=steps_per_stage)
+                            steps_per_stage=steps_per_stage, freeze_steps=freeze_steps)
     if max_stage is not None:
         eps = [e for e in eps if e["stage"] <= max_stage]
     rows, stats = run_episodes(spec, eps, workers=workers, batch_envs=batch_envs, record=record)
@@ -371,11 +379,12 @@ class StagewiseCallback(Callback):
     def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], every: int,
                  episodes_per_stage: int, seed: int, *, copies: int = 10, workers: int = 1,
                  batch_envs: int = 16, max_stage: int | None = None,
-                 per_stage: int | None = None, steps_per_stage: int | None = None):
+                 per_stage: int | None = None, steps_per_stage: int | None = None,
+                 freeze_steps: int = 0):
         self.demos, self.every, self.episodes = demos, max(1, every), episodes_per_stage
         self.seed, self.copies, self.workers = seed, copies, workers
         self.batch_envs, self.max_stage, self.per_stage = batch_envs, max_stage, per_stage
-        self.steps_per_stage = steps_per_stage
+        self.steps_per_stage, self.freeze_steps = steps_per_stage, freeze_steps
 
     def on_epoch_end(self, trainer, row: dict) -> None:
         if row["epoch"] % self.every:
@@ -386,7 +395,8 @@ class StagewiseCallback(Callback):
                                 seed_for(self.seed, "stagewise", row["epoch"]),
                                 workers=self.workers, batch_envs=self.batch_envs,
                                 max_stage=self.max_stage, per_stage=self.per_stage,
-                                steps_per_stage=self.steps_per_stage)
+                                steps_per_stage=self.steps_per_stage,
+                                freeze_steps=self.freeze_steps)
         trainer.model.train()
         for stage, g in df.groupby("stage"):
             row[f"stage{stage}_success"] = float(g["success"].mean())
@@ -404,8 +414,9 @@ class ProbeCallback(Callback):
     def __init__(self, demos: Mapping[str, Sequence[StoredDemo]], split_of: Mapping[str, str],
                  every: int, per_cell: int, seed: int, ensemble_seed: int, *,
                  copies: int = 10, workers: int = 1, batch_envs: int = 16,
-                 steps_per_stage: int | None = None):
-        self.episodes = probe_episodes(demos, split_of, per_cell, seed, steps_per_stage)
+                 steps_per_stage: int | None = None, freeze_steps: int = 0):
+        self.episodes = probe_episodes(demos, split_of, per_cell, seed, steps_per_stage,
+                                       freeze_steps)
         self.every, self.ensemble_seed, self.copies = max(1, every), ensemble_seed, copies
         self.workers, self.batch_envs = workers, batch_envs
 

@@ -80,7 +80,8 @@ def evaluate_method(cfg: StackingConfig | Run, method: str, net: StackingPolicyN
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
         progress=progress, parts_dir=parts,
-        steps_per_stage=cfg.eval_steps_per_stage).assign(method=method))
+        steps_per_stage=cfg.eval_steps_per_stage,
+        freeze_steps=cfg.freeze_stop_steps).assign(method=method))
 
 
 def evaluate_scripted(cfg: StackingConfig | Run, data: StackingData, progress: bool = True
@@ -97,7 +98,8 @@ def evaluate_scripted(cfg: StackingConfig | Run, data: StackingData, progress: b
         spec, data.heldout, episodes, seed_for(cfg.seed, "evaluation"),
         data.split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
         progress=progress, parts_dir=parts,
-        steps_per_stage=cfg.eval_steps_per_stage).assign(method="demo"))
+        steps_per_stage=cfg.eval_steps_per_stage,
+        freeze_steps=cfg.freeze_stop_steps).assign(method="demo"))
 
 
 @dataclass

@@ -11,6 +11,15 @@ actor and an :class:`EpisodeObserver`.
   ``steps_per_stage * (S - k)`` control steps, a one-stage episode ``steps_per_stage``. The
   runner sets it on the environment before each reset, so a pooled environment never keeps
   another episode's limit and the environment's own termination agrees with the runner's.
+* Frozen episodes: a spec with ``freeze_steps = K > 0`` ends, as the time-out it would become,
+  once the policy has executed the same zero-motion action for ``K`` steps in a row while no
+  block, the gripper and its fingers moved more than :data:`FREEZE_TOL` over those steps
+  (:func:`still_steps`). A learned policy's failures mostly end so: it stops, and the unchanged
+  observation keeps its greedy action unchanged to the time limit. The row then records the
+  time-out (``steps`` = the limit, ``outcome`` classified as at a time-out) and the step it
+  stopped at (``frozen_at``). It is a measured rule, not a proof (the state still drifts by
+  float rounding): ``benchmarks/stacking_freeze_stop.py`` compares its outcomes with full-length
+  runs. Recorded episodes (DAgger's rollouts, watching) always run to the limit.
 
 The scripted demonstrator's data collection keeps its own loop
 (:func:`osil.stacking.world.demonstrator.run_episode`): it reuses one environment and one
@@ -43,6 +52,35 @@ class Actor:
 
 
 # ------------------------------------------------------------------------------ lockstep runner
+
+# Metres (and metres of finger opening) that nothing may move over a frozen stretch: settling
+# contacts move a resting block by ~1e-6 m a step, a block sliding or a tower tipping by far more
+# than 1 mm over the stretch, so the rule never fires while anything is still going somewhere.
+FREEZE_TOL = 1e-3
+
+
+def _pose(observation: Mapping) -> np.ndarray:
+    """What must stand still for a freeze: every block's position, the gripper's position and
+    its finger opening, flat."""
+    return np.concatenate([np.ravel(observation["block_pos"]), np.ravel(observation["gripper_pos"]),
+                           np.ravel(observation["gripper_state"])[:1]])
+
+
+def still_steps(still: int, anchor: np.ndarray | None, last: np.ndarray | None,
+                action: np.ndarray, observation: Mapping) -> tuple[int, np.ndarray]:
+    """One step of the freeze count: ``(still, anchor)`` after executing ``action`` (``last``:
+    the action before it) into ``observation``. ``still`` counts the identical zero-motion
+    actions in a row since ``anchor`` (the :func:`_pose` where the stretch began); it restarts
+    at 1 with a new anchor when the zero-motion action changes or anything has moved more than
+    :data:`FREEZE_TOL` from the anchor, and is 0 after an action that moves."""
+    if action[:3].any():
+        return 0, None
+    pose = _pose(observation)
+    if (anchor is None or last is None or not np.array_equal(action, last)
+            or np.abs(pose - anchor).max() > FREEZE_TOL):
+        return 1, pose
+    return still + 1, anchor
+
 
 # Second seed word of an episode's expert-mixing generator (DAgger's mixture policy): a stream of
 # its own, independent of the environment's placements drawn from the same episode seed.
@@ -152,7 +190,9 @@ def run_lockstep(
         task = env.task
         limit = task.steps_per_stage if ep.get("one_stage") else task.time_limit_steps
         st = {"e": e, "env": env, "ts": ts, "steps": 0, "limit": limit, "start": k,
-              "best": task.stages_completed(), "boundaries": []}
+              "best": task.stages_completed(), "boundaries": [], "frozen_at": None,
+              "freeze": 0 if record else int(ep.get("freeze_steps") or 0),
+              "still": 0, "last": None, "anchor": None}
         if record:
             st["obs"] = [ts.observation]
             st["actions"] = []
@@ -170,7 +210,7 @@ def run_lockstep(
         ep, env = episodes[st["e"]], st["env"]
         task = env.task
         done = task.stages_completed()
-        timed_out = st["steps"] >= st["limit"]
+        timed_out = st["steps"] >= st["limit"] or st["frozen_at"] is not None
         if ep.get("one_stage"):
             success = done >= st["start"] + 1
             outcome = SUCCESS if success else task.outcome(timed_out=timed_out).value
@@ -180,8 +220,11 @@ def run_lockstep(
             outcome = task.outcome(timed_out=timed_out).value
             success = outcome == SUCCESS
         row = {k: v for k, v in ep.items() if k not in ("demo", "layout_obj")}
-        row.update(outcome=outcome, success=bool(success), steps=st["steps"],
+        steps = st["steps"] if st["frozen_at"] is None else st["limit"]  # the time-out's
+        row.update(outcome=outcome, success=bool(success), steps=steps,
                    stages_completed=int(done), stage_ends=list(st["boundaries"]))
+        if st["freeze"]:
+            row["frozen_at"] = st["frozen_at"]
         if record:
             obs = st["obs"]
             labels = [st["labeller"].act(o) for o in obs[:-1]]
@@ -221,6 +264,10 @@ def run_lockstep(
             st["ts"] = st["env"].step(a)
             st["steps"] += 1
             stats["steps"] += 1
+            if st["freeze"]:
+                st["still"], st["anchor"] = still_steps(st["still"], st["anchor"], st["last"],
+                                                        a, st["ts"].observation)
+                st["last"] = a
             if record:
                 st["actions"].append(a)
                 st["obs"].append(st["ts"].observation)
@@ -233,7 +280,10 @@ def run_lockstep(
                 if st["best"] > st["start"]:
                     st["boundaries"].append(st["steps"])
             one_done = one and done >= st["start"] + 1
-            if st["ts"].last() or st["steps"] >= st["limit"] or one_done:
+            if st["freeze"] and st["still"] >= st["freeze"] and not (st["ts"].last() or one_done):
+                st["frozen_at"] = st["steps"]
+            if (st["ts"].last() or st["steps"] >= st["limit"] or one_done
+                    or st["frozen_at"] is not None):
                 finish(s)
                 if pending:
                     start(s)

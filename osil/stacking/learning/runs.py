@@ -47,7 +47,8 @@ TRAIN_FIELDS = ("D", "heads", "hidden", "action_head", "bins", "dropout_p",
                 "max_frames_per_stage", "batch_tasks", "batch_grouping", "pairs_per_demo",
                 "bc_iterations", "iterations_per_epoch", "stagewise_every_epochs",
                 "stagewise_episodes", "probe_every_epochs", "probe_episodes_per_cell",
-                "stagewise_episodes_per_stage", "eval_steps_per_stage", "ensemble",
+                "stagewise_episodes_per_stage", "eval_steps_per_stage", "freeze_stop_steps",
+                "ensemble",
                 "pos_scale", "robot_scale",
                 "grip_loss", "grip_switch_weight", "attention_init_scale", "max_stages", "seed")
 # The fields that only the DAgger rounds read: they name the rounds' files

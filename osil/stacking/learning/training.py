@@ -136,14 +136,14 @@ def train_method(
                 seed_for(cfg.seed, cond, "stagewise", r), copies=cfg.ensemble,
                 workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
                 per_stage=cfg.stagewise_episodes_per_stage or None,
-                steps_per_stage=cfg.eval_steps_per_stage))
+                steps_per_stage=cfg.eval_steps_per_stage, freeze_steps=cfg.freeze_stop_steps))
         if cfg.probe_every_epochs and run.stem(method) == run.stem("dagger") and (
                 method != "bc" or r == 0):  # the full-demonstration policy's learning curve
             cbs.append(evaluation.ProbeCallback(
                 data.heldout, data.split_of, cfg.probe_every_epochs, cfg.probe_episodes_per_cell,
                 seed_for(cfg.seed, "evaluation"), seed_for(cfg.seed, "dagger", "ensemble"),
                 copies=cfg.ensemble, workers=cfg.eval_workers, batch_envs=cfg.batch_envs,
-                steps_per_stage=cfg.eval_steps_per_stage))
+                steps_per_stage=cfg.eval_steps_per_stage, freeze_steps=cfg.freeze_stop_steps))
         common = dict(seed=seed, device=training_device(), meta=run.model_meta(method, r),
                       checkpoint_path=path, iterations_per_epoch=cfg.iterations_per_epoch,
                       checkpoint_every=1, callbacks=cbs, ema_decay=cfg.ema_decay)

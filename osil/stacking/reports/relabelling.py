@@ -53,7 +53,8 @@ def evaluate_relabellings(cfg: StackingConfig | Run, demos: Mapping[str, Sequenc
     return cached_pickle(path, lambda parts: evaluation.evaluate(
         spec, demos, int(episodes_per_task), seed_for(cfg.seed, "relabel evaluation"),
         split_of, workers=cfg.eval_workers, batch_envs=cfg.batch_envs, progress=progress,
-        parts_dir=parts, steps_per_stage=cfg.eval_steps_per_stage).assign(method=method))
+        parts_dir=parts, steps_per_stage=cfg.eval_steps_per_stage,
+        freeze_steps=cfg.freeze_stop_steps).assign(method=method))
 
 
 def relabelling_table(rows: pd.DataFrame) -> pd.DataFrame:
