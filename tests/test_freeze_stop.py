@@ -25,27 +25,30 @@ def _obs(blocks=((0.0, 0.0, 0.42),), gripper=(0.0, 0.0, 0.6), opening=0.08) -> d
             "gripper_state": np.asarray([opening, 1.0])}
 
 
-def test_the_count_restarts_on_motion_on_another_action_and_on_anything_moving():
+def test_the_count_restarts_on_motion_a_closed_grip_another_action_and_anything_moving():
     still, anchor, last = 0, None, None
     hold = np.array([0, 0, 0, 1], np.float32)
-    for k in range(1, 6):  # the same zero-motion action, nothing moving: counts up
+    for k in range(1, 6):  # the same zero-motion open-grip action, nothing moving: counts up
         still, anchor = lockstep.still_steps(still, anchor, last, hold, _obs())
         last = hold
         assert still == k
     # drift below the tolerance keeps counting; a block moving past it restarts the stretch
     still, anchor = lockstep.still_steps(still, anchor, last, hold,
-                                         _obs(blocks=((0.0, 0.0, 0.4205),)))
+                                         _obs(blocks=((0.0, 0.0, 0.42005),)))
     assert still == 6
     still, anchor = lockstep.still_steps(still, anchor, last, hold,
-                                         _obs(blocks=((0.0, 0.002, 0.42),)))
-    assert still == 1 and anchor[1] == pytest.approx(0.002)
+                                         _obs(blocks=((0.0, 0.0002, 0.42),)))
+    assert still == 1 and anchor[1] == pytest.approx(0.0002)
     # so do the gripper and the fingers
-    s, _ = lockstep.still_steps(3, anchor, last, hold, _obs(blocks=((0.0, 0.002, 0.42),),
-                                                             opening=0.07))
+    s, _ = lockstep.still_steps(3, anchor, last, hold, _obs(blocks=((0.0, 0.0002, 0.42),),
+                                                             opening=0.0798))
     assert s == 1
-    # another zero-motion action (the grip flips) starts a new stretch; motion ends it
+    # another open-grip zero-motion action starts a new stretch
+    half = np.array([0, 0, 0, 0.5], np.float32)
+    assert lockstep.still_steps(still, anchor, hold, half, _obs())[0] == 1
+    # a closed grip never counts (a held block can creep), nor does motion
     close = np.array([0, 0, 0, -1], np.float32)
-    assert lockstep.still_steps(still, anchor, hold, close, _obs())[0] == 1
+    assert lockstep.still_steps(still, anchor, close, close, _obs()) == (0, None)
     move = np.array([0.1, 0, 0, 1], np.float32)
     assert lockstep.still_steps(still, anchor, hold, move, _obs()) == (0, None)
 

@@ -12,14 +12,14 @@ actor and an :class:`EpisodeObserver`.
   runner sets it on the environment before each reset, so a pooled environment never keeps
   another episode's limit and the environment's own termination agrees with the runner's.
 * Frozen episodes: a spec with ``freeze_steps = K > 0`` ends, as the time-out it would become,
-  once the policy has executed the same zero-motion action for ``K`` steps in a row while no
-  block, the gripper and its fingers moved more than :data:`FREEZE_TOL` over those steps
-  (:func:`still_steps`). A learned policy's failures mostly end so: it stops, and the unchanged
-  observation keeps its greedy action unchanged to the time limit. The row then records the
-  time-out (``steps`` = the limit, ``outcome`` classified as at a time-out) and the step it
-  stopped at (``frozen_at``). It is a measured rule, not a proof (the state still drifts by
-  float rounding): ``benchmarks/stacking_freeze_stop.py`` compares its outcomes with full-length
-  runs. Recorded episodes (DAgger's rollouts, watching) always run to the limit.
+  once the policy has executed the same zero-motion action with the grip open for ``K`` steps
+  in a row while no block, the gripper and its fingers moved more than :data:`FREEZE_TOL`
+  (:func:`still_steps`). A learned policy's failures mostly end so: it stops, and the
+  unchanged observation keeps its greedy action unchanged to the time limit. The row then
+  records the time-out (``steps`` = the limit, ``outcome`` classified as at a time-out) and
+  the step it stopped at (``frozen_at``). It is a measured rule, not a proof (the state still
+  drifts by float rounding): ``benchmarks/stacking_freeze_stop.py`` compares its outcomes with
+  full-length runs. Recorded episodes (DAgger's rollouts, watching) always run to the limit.
 
 The scripted demonstrator's data collection keeps its own loop
 (:func:`osil.stacking.world.demonstrator.run_episode`): it reuses one environment and one
@@ -53,10 +53,12 @@ class Actor:
 
 # ------------------------------------------------------------------------------ lockstep runner
 
-# Metres (and metres of finger opening) that nothing may move over a frozen stretch: settling
-# contacts move a resting block by ~1e-6 m a step, a block sliding or a tower tipping by far more
-# than 1 mm over the stretch, so the rule never fires while anything is still going somewhere.
-FREEZE_TOL = 1e-3
+# Metres (and metres of finger opening) that nothing may move from the start of a frozen
+# stretch: settling contacts move a resting block by ~1e-6 m a step (~2e-5 m over 20 steps). A
+# policy holding a block closed above its target let it sag 0.9 mm over 60 still steps and then
+# released it, a success: such creep restarts the stretch at 0.1 mm, and a closed grip never
+# counts (see still_steps).
+FREEZE_TOL = 1e-4
 
 
 def _pose(observation: Mapping) -> np.ndarray:
@@ -70,10 +72,11 @@ def still_steps(still: int, anchor: np.ndarray | None, last: np.ndarray | None,
                 action: np.ndarray, observation: Mapping) -> tuple[int, np.ndarray]:
     """One step of the freeze count: ``(still, anchor)`` after executing ``action`` (``last``:
     the action before it) into ``observation``. ``still`` counts the identical zero-motion
-    actions in a row since ``anchor`` (the :func:`_pose` where the stretch began); it restarts
-    at 1 with a new anchor when the zero-motion action changes or anything has moved more than
-    :data:`FREEZE_TOL` from the anchor, and is 0 after an action that moves."""
-    if action[:3].any():
+    actions with the grip open (``action[3] >= 0``, as the environment reads it) in a row since
+    ``anchor`` (the :func:`_pose` where the stretch began); it restarts at 1 with a new anchor
+    when the action changes or anything has moved more than :data:`FREEZE_TOL` from the
+    anchor, and is 0 after an action that moves or closes the grip (a held block can creep)."""
+    if action[:3].any() or action[3] < 0:  # moving, or the grip closed (the env: >= 0 opens)
         return 0, None
     pose = _pose(observation)
     if (anchor is None or last is None or not np.array_equal(action, last)
