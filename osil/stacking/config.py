@@ -229,11 +229,12 @@ class StackingConfig:
     executed the same zero-motion action, the grip open, this many steps in a row with nothing
     moving (no block, the gripper and its fingers by more than 0.1 mm over the stretch;
     ``osil.stacking.learning.lockstep``); 0: every episode runs to its limit (the paper's
-    evaluation). Every evaluation, stage-wise point and probe uses it, never a DAgger rollout. A learned policy that fails
-    mostly stops moving and stays still to the limit, so this cuts most of an evaluation's steps;
-    it is a measured rule, not an exact one (``benchmarks/stacking_freeze_stop.py`` compares it
-    with full-length runs; docs/long_horizons.md has the measurement behind ``small``'s 20: the
-    scripted demonstrator holds still at most 4 steps in a row)."""
+    evaluation). Every evaluation, stage-wise point and probe uses it, never a DAgger rollout.
+    A learned policy that fails mostly stops moving and stays still to the limit, so this cuts
+    most of an evaluation's steps; it is a measured rule, not an exact one
+    (``benchmarks/stacking_freeze_stop.py`` compares it with full-length runs;
+    docs/long_horizons.md has the measurement behind ``small``'s 20: the scripted demonstrator
+    holds still at most 4 steps in a row)."""
     eval_episodes_per_task: int = 10
     """Evaluation episodes per task, each conditioned on a different held-out demonstration
     (cycled when the task has fewer; the paper: 100)."""
