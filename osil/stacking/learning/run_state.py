@@ -35,26 +35,20 @@ import datetime as _dt
 import gzip
 import hashlib
 import json
-import os
 import platform
-import shutil
 import sys
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
-from osil.io import atomic_write_text, disk_full_as_error, repo_root, temp_path_for
+from osil.io import atomic_write_bytes, atomic_write_text, repo_root
 
 FORMAT = 1
-# Read and written in blocks of this size: a rollout file is tens of MB.
-_BLOCK = 1 << 20
 
 
 def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
     with open(path, "rb") as f:
-        while chunk := f.read(_BLOCK):
-            h.update(chunk)
-    return h.hexdigest()
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def _run_files(folder: Path) -> list[str]:
@@ -78,15 +72,6 @@ def _processor() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def _commit() -> str | None:
-    from osil.figures import git_commit
-
-    try:
-        return git_commit()
-    except Exception:  # not a checkout: the pack still works
-        return None
 
 
 def default_root() -> Path:
@@ -120,6 +105,7 @@ def pack(cfg, root: str | Path | None = None, verbose: bool = True) -> Path:
     """Pack the cache folder of ``cfg``'s run (a ``StackingConfig`` or ``Run``) into
     :func:`pack_dir`; returns it. Packing again updates it: only files that changed are
     compressed again, and files the run no longer has (finished evaluation parts) leave."""
+    from osil.figures import git_commit
     from osil.stacking.learning.runs import Run
 
     run = Run.of(cfg)
@@ -139,18 +125,8 @@ def pack(cfg, root: str | Path | None = None, verbose: bool = True) -> Path:
         target = dest / "files" / (rel + ".gz")
         prev = old_files.get(rel)
         if not (prev and prev["sha256"] == digest and target.exists()):
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with disk_full_as_error(target):
-                tmp = temp_path_for(target)
-                try:
-                    # mtime=0 and no name in the header: the same file packs to the same bytes
-                    with open(src, "rb") as fin, open(tmp, "wb") as raw, \
-                            gzip.GzipFile(filename="", mode="wb", fileobj=raw, mtime=0) as fout:
-                        shutil.copyfileobj(fin, fout, _BLOCK)
-                    os.replace(tmp, target)
-                finally:
-                    if tmp.exists():
-                        tmp.unlink()
+            # mtime=0 (and no name in the header): the same file packs to the same bytes
+            atomic_write_bytes(target, gzip.compress(src.read_bytes(), mtime=0))
         entries.append({"path": rel, "bytes": size, "sha256": digest})
     keep = {e["path"] + ".gz" for e in entries}
     for path in sorted((dest / "files").rglob("*.gz")):
@@ -161,7 +137,7 @@ def pack(cfg, root: str | Path | None = None, verbose: bool = True) -> Path:
             folder.rmdir()
     state = {
         "format": FORMAT, "family": "stacking", "run": run.dir.name,
-        "run_key": json.loads(json.dumps(run.key)), "commit": _commit(),
+        "run_key": json.loads(json.dumps(run.key)), "commit": git_commit(),
         "packed_at": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
         "processor": _processor(), "files": entries,
     }
@@ -214,28 +190,15 @@ def unpack(cfg, root: str | Path | None = None, verbose: bool = True) -> list[st
         if not packed.exists():
             raise CorruptFileError(packed, "is missing from the pack",
                                    "check out runs/ again from git, or pack the run again")
-        target.parent.mkdir(parents=True, exist_ok=True)
-        with disk_full_as_error(target):
-            tmp = temp_path_for(target)
-            try:
-                h = hashlib.sha256()
-                try:
-                    with gzip.open(packed, "rb") as fin, open(tmp, "wb") as fout:
-                        while chunk := fin.read(_BLOCK):
-                            h.update(chunk)
-                            fout.write(chunk)
-                except (OSError, EOFError) as exc:
-                    if isinstance(exc, OSError) and exc.errno is not None:
-                        raise
-                    raise CorruptFileError(packed, f"is not a readable gzip file ({exc})",
-                                           "check out runs/ again from git") from None
-                if h.hexdigest() != entry["sha256"]:
-                    raise CorruptFileError(packed, "does not match the sha256 in state.json",
-                                           "check out runs/ again from git")
-                os.replace(tmp, target)
-            finally:
-                if tmp.exists():
-                    tmp.unlink()
+        try:
+            data = gzip.decompress(packed.read_bytes())
+        except (gzip.BadGzipFile, EOFError, zlib.error) as exc:
+            raise CorruptFileError(packed, f"is not a readable gzip file ({exc})",
+                                   "check out runs/ again from git") from None
+        if hashlib.sha256(data).hexdigest() != entry["sha256"]:
+            raise CorruptFileError(packed, "does not match the sha256 in state.json",
+                                   "check out runs/ again from git")
+        atomic_write_bytes(target, data)  # makes the folder; a full disk leaves no file
         written.append(rel)
     if verbose:
         print(f"unpacked run {run.dir.name} into {run.dir}: {len(written)} files written, "
