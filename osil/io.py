@@ -46,6 +46,17 @@ def env_path(name: str) -> Path | None:
     return path if path.is_absolute() else repo_root() / path
 
 
+def shown_path(path) -> str:
+    """``path`` as printed to a reader: relative to the repository root when it lies inside it
+    (``cache/stacking/...``, the same in every checkout and in a committed executed notebook),
+    else as given."""
+    path = Path(os.path.abspath(path))  # not resolve(): a symlinked cache stays cache/
+    try:
+        return str(path.relative_to(repo_root()))
+    except ValueError:
+        return str(path)
+
+
 def cache_dir() -> Path:
     """Where datasets and checkpoints are cached: ``$OSIL_CACHE_DIR`` (a relative path from the
     repository root) or ``<repo>/cache``."""

@@ -342,8 +342,12 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # - learning curve: a probe point every 3 000 iterations (4 in BC, one per DAgger round),
     #   10 episodes per cell (140 a point; the pooled split intervals decide the plateau).
     # - freeze_stop_steps 20: a policy still for 20 steps stays still (the field's docstring).
+    # - dagger_rounds 3: the learning curve's plateau rule (the last two probe points inside
+    #   each other's intervals) held for BC at 9 000 / 12 000 iterations and for the DAgger
+    #   rounds only from round 2 to round 3; the evaluation time the freeze stop saves pays
+    #   for the third round (docs/long_horizons.md, "The learning curve").
     small = StackingConfig(
-        bc_iterations=12_000, dagger_rounds=2, dagger_iterations=3_000,
+        bc_iterations=12_000, dagger_rounds=3, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
         eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,

@@ -18,7 +18,7 @@ import pandas as pd
 from osil import provenance
 from osil.config import seed_for
 from osil.executor import spawn_context
-from osil.io import cached_pickle
+from osil.io import cached_pickle, shown_path
 from osil.stacking.config import StackingConfig
 from osil.stacking.data.splits import StackingData, check_data
 from osil.stacking.learning import evaluation
@@ -310,7 +310,7 @@ def run(cfg: StackingConfig | Run, methods: Sequence[str] | None = None, callbac
             p.start()
             procs.append((p, g, log))
             if progress:
-                print(f"process {i}: {', '.join(g)} (log: {log})", flush=True)
+                print(f"process {i}: {', '.join(g)} (log: {shown_path(log)})", flush=True)
         try:
             evals = [evaluate_scripted(sub, data, progress)]
             _run_parent_jobs(sub, data, jobs, procs, progress)
