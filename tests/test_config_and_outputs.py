@@ -202,6 +202,23 @@ def test_relative_cache_and_figures_dirs_are_taken_from_the_repository_root(tmp_
     assert not (tmp_path / "scratch").exists()
 
 
+def test_printed_paths_inside_the_checkout_are_relative_to_it(tmp_path, monkeypatch):
+    """What a run prints (and a committed executed notebook keeps) names folders of the
+    checkout as ``cache/...``, the same on every machine; other paths stay as they are."""
+    from osil.io import shown_path
+
+    monkeypatch.chdir(tmp_path)
+    assert shown_path(repo_root() / "cache" / "stacking" / "x.log") == "cache/stacking/x.log"
+    assert shown_path(tmp_path / "elsewhere") == str(tmp_path / "elsewhere")
+    link = repo_root() / "scratch" / "shown-path-link"  # a symlinked folder keeps its name
+    link.parent.mkdir(exist_ok=True)
+    link.symlink_to(tmp_path)
+    try:
+        assert shown_path(link / "f") == "scratch/shown-path-link/f"
+    finally:
+        link.unlink()
+
+
 def test_reference_tables_cover_the_paper():
     assert set(reference.TABLES) == set(range(1, 12))
     assert list(reference.table(2).index) == list(range(2, 11))

@@ -1,6 +1,7 @@
 """Every numbered notebook runs end to end at ``ci`` scale (papermill), writing only to scratch."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -129,6 +130,9 @@ def test_every_notebook_carries_the_kernel_metadata_jupyterlab_writes(path: Path
 
 
 EXECUTED = repo_root() / "notebooks" / "executed"
+# an absolute path into a checkout's own folders (/home/me/osil/cache/...), which an executed
+# copy would carry to every reader
+ABSOLUTE_REPO_PATH = re.compile(r"(?<![\w.])/(?:[\w.-]+/)+(?:cache|figures|policies|notebooks)\b")
 # The notebooks whose executed copies ship for readers: the run behind the learned figures.
 SHIPPED_EXECUTED = ("03_stacking.ipynb", "04_ensembles_failures.ipynb")
 
@@ -156,3 +160,6 @@ def test_the_executed_copies_are_the_committed_notebooks_run_at_small():
         for cell in code:
             assert cell.execution_count is not None, (name, cell.source[:60])
             assert not [o for o in cell.outputs if o.output_type == "error"], name
+            printed = "".join(o.get("text", "") for o in cell.outputs)
+            assert not ABSOLUTE_REPO_PATH.findall(printed), \
+                f"{name} prints a path of the machine that ran it: use osil.io.shown_path"
