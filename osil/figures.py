@@ -41,16 +41,17 @@ def figures_dir(scale: str) -> Path:
 
 def git_commit() -> str:
     """The current commit (with ``-dirty`` if the tree has uncommitted changes outside
-    ``figures/``), or 'unknown'."""
+    ``figures/`` and ``notebooks/executed/``), or 'unknown'."""
     try:
         root = repo_root()
         sha = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            # the outputs themselves (figures/ and its manifest) do not make the code dirty
+            # a run's outputs do not make the code dirty: figures/ with its manifest, and the
+            # executed copy that papermill rewrites cell by cell while the notebook runs
             ["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-             ":(exclude)figures"],
+             ":(exclude)figures", ":(exclude)notebooks/executed"],
             cwd=root, capture_output=True, text=True, check=True,
         ).stdout.strip()
         return sha + ("-dirty" if dirty else "")
