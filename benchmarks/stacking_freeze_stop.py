@@ -14,7 +14,7 @@ acting as in the main evaluation: the ensemble, its seed, the time limit):
 * ``--per-cell N``: a probe of ``N`` episodes per (split, stage count) cell, run in one process
   twice, in alternation per method: to the limit (before) and with the stop (after). Prints
   the steps and wall time of each, episodes/s and their ratio, and the episodes whose outcome
-  class, success or completed stages differ.
+  class, success, completed stages or steps differ.
 * ``--main``: the main evaluation's episodes (every task, >= 100 per cell at ``small``) with the
   stop, against the shipped policies' own full-length evaluation
   (``policies/stacking/<scale>/evaluations.csv.gz``, the same episodes): the same comparison,
@@ -38,7 +38,7 @@ from osil.stacking.learning.training import load_data
 from osil.stacking.watch import shipped_policy
 
 KEYS = ["task", "episode"]
-COMPARED = ["outcome", "success", "stages_completed"]
+COMPARED = ["outcome", "success", "stages_completed", "steps"]
 
 
 def _spec(cfg, method: str):
@@ -54,8 +54,8 @@ def _run(spec, episodes, workers: int, batch_envs: int) -> tuple[pd.DataFrame, d
 
 
 def differences(before: pd.DataFrame, after: pd.DataFrame) -> pd.DataFrame:
-    """The episodes (matched by task and episode index) whose outcome, success or completed
-    stages differ between two runs of the same episodes."""
+    """The episodes (matched by task and episode index) whose outcome, success, completed
+    stages or steps differ between two runs of the same episodes."""
     m = before[KEYS + COMPARED].merge(after[KEYS + COMPARED], on=KEYS, suffixes=("", "_after"),
                                       validate="one_to_one")
     if len(m) != len(before) or len(m) != len(after):

@@ -50,11 +50,13 @@ def shown_path(path) -> str:
     """``path`` as printed to a reader: relative to the repository root when it lies inside it
     (``cache/stacking/...``, the same in every checkout and in a committed executed notebook),
     else as given."""
-    path = Path(os.path.abspath(path))  # not resolve(): a symlinked cache stays cache/
-    try:
-        return str(path.relative_to(repo_root()))
-    except ValueError:
-        return str(path)
+    given = Path(os.path.abspath(path))  # first unresolved: a symlinked cache stays cache/
+    for candidate in (given, given.resolve()):
+        try:
+            return str(candidate.relative_to(repo_root()))
+        except ValueError:
+            pass
+    return str(path)
 
 
 def cache_dir() -> Path:

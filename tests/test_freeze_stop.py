@@ -43,9 +43,15 @@ def test_the_count_restarts_on_motion_a_closed_grip_another_action_and_anything_
     s, _ = lockstep.still_steps(3, anchor, last, hold, _obs(blocks=((0.0, 0.0002, 0.42),),
                                                              opening=0.0798))
     assert s == 1
-    # another open-grip zero-motion action starts a new stretch
+    s, _ = lockstep.still_steps(3, anchor, last, hold, _obs(blocks=((0.0, 0.0002, 0.42),),
+                                                             gripper=(0.0, 0.0002, 0.6)))
+    assert s == 1
+    assert lockstep.still_steps(3, anchor, last, hold,
+                                _obs(blocks=((0.0, 0.0002, 0.42),)))[0] == 4  # nothing moved
+    # another open-grip zero-motion action starts a new stretch, the state unchanged
     half = np.array([0, 0, 0, 0.5], np.float32)
-    assert lockstep.still_steps(still, anchor, hold, half, _obs())[0] == 1
+    assert lockstep.still_steps(still, anchor, hold, half,
+                                _obs(blocks=((0.0, 0.0002, 0.42),)))[0] == 1
     # a closed grip never counts (a held block can creep), nor does motion
     close = np.array([0, 0, 0, -1], np.float32)
     assert lockstep.still_steps(still, anchor, close, close, _obs()) == (0, None)
@@ -69,6 +75,59 @@ def test_a_still_policy_ends_frozen_as_the_time_out_it_would_become():
         assert 20 <= b["frozen_at"] < b["steps"]
     assert [r["steps"] for r in rows1] == [limit, limit, 2 * limit]
     assert st1["steps"] == sum(r["frozen_at"] for r in rows1) < st0["steps"] / 2
+
+
+def test_a_frozen_final_failure_ends_at_the_tasks_next_failure_check():
+    """Run on, a frozen manipulation failure or wrong move would have ended at the task's next
+    failure check (its blocks at rest), anything else at the limit."""
+    from osil.stacking.world.outcomes import Outcome
+    from osil.stacking.world.task import OUTCOME_FAILURE_CHECK_EVERY as every
+
+    for fail in (Outcome.MANIPULATION_FAILURE.value, Outcome.WRONG_MOVE.value):
+        assert lockstep.frozen_end(fail, 63, 180) == 2 * every
+        assert lockstep.frozen_end(fail, 2 * every, 180) == 3 * every  # its check did not end it
+        assert lockstep.frozen_end(fail, 170, 180) == 180
+    assert lockstep.frozen_end(Outcome.RECOVERABLE.value, 63, 180) == 180
+
+
+def test_the_stop_needs_the_tasks_success_check_inside_its_stretch():
+    from osil.stacking.config import MIN_FREEZE_STOP_STEPS
+    from osil.stacking.world.task import OUTCOME_CHECK_EVERY
+
+    assert MIN_FREEZE_STOP_STEPS == OUTCOME_CHECK_EVERY
+    for k in (1, OUTCOME_CHECK_EVERY - 1):
+        with pytest.raises(ValueError, match="freeze_steps must be 0"):
+            _episodes("ab", 1, freeze_steps=k)
+        with pytest.raises(ValueError, match="freeze_stop_steps must be 0"):
+            load_config("stacking", "small", freeze_stop_steps=k)
+    assert _episodes("ab", 1, freeze_steps=OUTCOME_CHECK_EVERY)[0]["freeze_steps"] == 5
+
+
+class _StillOrStack(lockstep.Actor):
+    """Even episodes stand still; odd ones act as the noise-free scripted demonstrator."""
+
+    def begin(self, slot, e, env, episode):
+        from osil.stacking.world.demonstrator import ScriptedPolicy
+
+        self.__dict__.setdefault("e", {})[slot] = e
+        self.__dict__.setdefault("demo", {})[slot] = ScriptedPolicy.for_env(env)
+
+    def act(self, slots, episodes, observations):
+        return np.asarray([[0, 0, 0, 1] if self.e[s] % 2 == 0 else self.demo[s](o)
+                           for s, o in zip(slots, observations)], np.float32)
+
+
+def test_a_reused_environment_keeps_no_freeze_of_the_episode_before():
+    """One environment runs a frozen episode, then a moving one, then a frozen one: the moving
+    one is the same as without the stop."""
+    stop = _episodes("ab", 3, steps_per_stage=90, freeze_steps=20)
+    full = _episodes("ab", 3, steps_per_stage=90)
+    rows1, _ = lockstep.run_lockstep(_StillOrStack(), stop, batch_envs=1)
+    rows0, _ = lockstep.run_lockstep(_StillOrStack(), full, batch_envs=1)
+    assert rows1[0]["frozen_at"] is not None and rows1[2]["frozen_at"] is not None
+    assert rows1[1]["frozen_at"] is None and rows1[1]["success"]
+    for k in ("outcome", "success", "stages_completed", "steps"):
+        assert [r[k] for r in rows1] == [r[k] for r in rows0], k
 
 
 class _PauseThenStack(lockstep.Actor):
@@ -107,6 +166,10 @@ def test_recorded_episodes_run_to_the_limit():
     (row,), st = lockstep.run_lockstep(EV.ZeroSpec().actor(eps), eps, batch_envs=1, record=True)
     assert row["steps"] == st["steps"] == 30 and len(row["trajectory"]["actions"]) == 30
     assert "frozen_at" not in row
+    # a stretch that reaches the stop at the limit itself is a plain time-out, not a freeze
+    eps = _episodes("ab", 1, steps_per_stage=20, freeze_steps=20)
+    (row,), _ = lockstep.run_lockstep(EV.ZeroSpec().actor(eps), eps, batch_envs=1)
+    assert row["steps"] == 20 and row["frozen_at"] is None
     with pytest.raises(ValueError, match="freeze_steps must be >= 0"):
         _episodes("ab", 1, freeze_steps=-1)
 

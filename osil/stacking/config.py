@@ -106,6 +106,11 @@ def _stacking_data_presets() -> dict[str, StackingDataConfig]:
 register("stacking_data", StackingDataConfig, _stacking_data_presets())
 
 
+# osil.stacking.world.task.OUTCOME_CHECK_EVERY (a test holds them equal; configs do not import
+# the world)
+MIN_FREEZE_STOP_STEPS = 5
+
+
 @dataclass(frozen=True)
 class StackingConfig:
     """Block stacking policies (paper sections 4-5, appendix B): BC, DAgger, Snapshot and
@@ -234,7 +239,8 @@ class StackingConfig:
     most of an evaluation's steps; it is a measured rule, not an exact one
     (``benchmarks/stacking_freeze_stop.py`` compares it with full-length runs;
     docs/long_horizons.md has the measurement behind ``small``'s 20: the scripted demonstrator
-    holds still at most 4 steps in a row)."""
+    holds still at most 4 steps in a row). At least 5 when on: the task checks for success
+    every 5 steps, and a shorter stop could cut a settled success before its check."""
     eval_episodes_per_task: int = 10
     """Evaluation episodes per task, each conditioned on a different held-out demonstration
     (cycled when the task has fewer; the paper: 100)."""
@@ -311,6 +317,11 @@ class StackingConfig:
         optional_int_field(self, "round_eval_episodes_per_task", 1, "eval_episodes_per_task")
         optional_int_field(self, "eval_steps_per_stage", 1, "the environment's STEPS_PER_STAGE")
         int_field(self, "freeze_stop_steps", 0)
+        if 0 < self.freeze_stop_steps < MIN_FREEZE_STOP_STEPS:
+            raise ValueError(
+                f"StackingConfig.freeze_stop_steps must be 0 (off) or >= "
+                f"{MIN_FREEZE_STOP_STEPS}, the steps between the task's success checks (a "
+                f"shorter stop could cut a settled success); got {self.freeze_stop_steps}")
         for name in ("eval_workers", "train_workers", "batch_envs", "torch_threads"):
             int_field(self, name, 1)
         choice_field(self, "grip_loss", ("l2", "logistic"))
@@ -342,10 +353,11 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # - learning curve: a probe point every 3 000 iterations (4 in BC, one per DAgger round),
     #   10 episodes per cell (140 a point; the pooled split intervals decide the plateau).
     # - freeze_stop_steps 20: a policy still for 20 steps stays still (the field's docstring).
-    # - dagger_rounds 3: the learning curve's plateau rule (the last two probe points inside
-    #   each other's intervals) held for BC at 9 000 / 12 000 iterations and for the DAgger
-    #   rounds only from round 2 to round 3; the evaluation time the freeze stop saves pays
-    #   for the third round (docs/long_horizons.md, "The learning curve").
+    # - dagger_rounds 3: train to the learning curve's plateau rule (the last two probe points
+    #   inside each other's intervals): it held for BC at 9 000 / 12 000 iterations, and for
+    #   the DAgger rounds only from round 2 to round 3 (which settled the training probe
+    #   without lifting the longer tasks; docs/long_horizons.md, "The learning curve"). The
+    #   evaluation time the freeze stop saves pays for the third round.
     small = StackingConfig(
         bc_iterations=12_000, dagger_rounds=3, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,

@@ -227,12 +227,17 @@ def make_episodes(
     environment's ``STEPS_PER_STAGE``), kept in the spec and so in its result row;
     ``freeze_steps``: end an episode frozen for that many steps as its time-out (0: never;
     :mod:`.lockstep`), likewise kept."""
-    from osil.stacking.world.task import STEPS_PER_STAGE
+    from osil.stacking.world.task import OUTCOME_CHECK_EVERY, STEPS_PER_STAGE
     from osil.validate import check_int
 
     sps = STEPS_PER_STAGE if steps_per_stage is None else check_int(
         "steps_per_stage", steps_per_stage, min=1)
     freeze_steps = check_int("freeze_steps", freeze_steps, min=0)
+    if 0 < freeze_steps < OUTCOME_CHECK_EVERY:
+        # the task checks for success every OUTCOME_CHECK_EVERY steps: a shorter stop could
+        # cut a settled success before its check
+        raise ValueError(f"freeze_steps must be 0 (off) or >= {OUTCOME_CHECK_EVERY}, the "
+                         f"steps between the task's success checks; got {freeze_steps}")
     out = []
     for task in sorted(demos):
         lay = layout_of(task)

@@ -16,8 +16,9 @@ actor and an :class:`EpisodeObserver`.
   in a row while no block, the gripper and its fingers moved more than :data:`FREEZE_TOL`
   (:func:`still_steps`). A learned policy's failures mostly end so: it stops, and the
   unchanged observation keeps its greedy action unchanged to the time limit. The row then
-  records the time-out (``steps`` = the limit, ``outcome`` classified as at a time-out) and
-  the step it stopped at (``frozen_at``). It is a measured rule, not a proof (the state still
+  records the end the episode would have had (:func:`frozen_end`: ``outcome`` classified as
+  at a time-out, ``steps`` the limit, or for a final failure the task's next failure check)
+  and the step it stopped at (``frozen_at``). It is a measured rule, not a proof (the state still
   drifts by float rounding): ``benchmarks/stacking_freeze_stop.py`` compares its outcomes with
   full-length runs. Recorded episodes (DAgger's rollouts, watching) always run to the limit.
 
@@ -36,6 +37,7 @@ import numpy as np
 
 from osil.stacking.world.layouts import Layout
 from osil.stacking.world.outcomes import Outcome
+from osil.stacking.world.task import OUTCOME_FAILURE_CHECK_EVERY
 
 SUCCESS = Outcome.SUCCESS.value
 
@@ -83,6 +85,20 @@ def still_steps(still: int, anchor: np.ndarray | None, last: np.ndarray | None,
             or np.abs(pose - anchor).max() > FREEZE_TOL):
         return 1, pose
     return still + 1, anchor
+
+
+_FINAL_FAILURES = (Outcome.MANIPULATION_FAILURE.value, Outcome.WRONG_MOVE.value)
+
+
+def frozen_end(outcome: str, frozen_at: int, limit: int) -> int:
+    """The step at which an episode frozen at step ``frozen_at`` would have ended, run on: a
+    final failure (manipulation failure, wrong move; its blocks at rest) at the task's next
+    failure check (every ``OUTCOME_FAILURE_CHECK_EVERY`` steps, ``task.after_step``; the check
+    at ``frozen_at`` itself, if any, did not end it), anything else at the time ``limit``."""
+    if outcome in _FINAL_FAILURES:
+        every = OUTCOME_FAILURE_CHECK_EVERY
+        return min(limit, (frozen_at // every + 1) * every)
+    return limit
 
 
 # Second seed word of an episode's expert-mixing generator (DAgger's mixture policy): a stream of
@@ -223,7 +239,8 @@ def run_lockstep(
             outcome = task.outcome(timed_out=timed_out).value
             success = outcome == SUCCESS
         row = {k: v for k, v in ep.items() if k not in ("demo", "layout_obj")}
-        steps = st["steps"] if st["frozen_at"] is None else st["limit"]  # the time-out's
+        steps = st["steps"] if st["frozen_at"] is None else frozen_end(outcome, st["frozen_at"],
+                                                                       st["limit"])
         row.update(outcome=outcome, success=bool(success), steps=steps,
                    stages_completed=int(done), stage_ends=list(st["boundaries"]))
         if st["freeze"]:
@@ -283,6 +300,7 @@ def run_lockstep(
                 if st["best"] > st["start"]:
                     st["boundaries"].append(st["steps"])
             one_done = one and done >= st["start"] + 1
+            # at the limit the environment's own time-out ends it (ts.last()): not a freeze
             if st["freeze"] and st["still"] >= st["freeze"] and not (st["ts"].last() or one_done):
                 st["frozen_at"] = st["steps"]
             if (st["ts"].last() or st["steps"] >= st["limit"] or one_done
