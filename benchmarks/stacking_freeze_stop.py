@@ -84,7 +84,7 @@ def report(method: str, before: pd.DataFrame, after: pd.DataFrame, before_s: flo
     else:
         print(f"  wall {a_s:.1f} s with the stop ({n / a_s:.2f} episodes/s; the full-length "
               "evaluation's time was not recorded)")
-    print(f"  outcome, success or stages completed differ in {len(diff)} of {n} episodes")
+    print(f"  outcome, success, stages completed or steps differ in {len(diff)} of {n} episodes")
     if len(diff):
         print(diff.to_string())
 

@@ -106,11 +106,13 @@ def test_the_stop_needs_the_tasks_success_check_inside_its_stretch():
 class _StillOrStack(lockstep.Actor):
     """Even episodes stand still; odd ones act as the noise-free scripted demonstrator."""
 
+    def __init__(self):
+        self.e, self.demo = {}, {}
+
     def begin(self, slot, e, env, episode):
         from osil.stacking.world.demonstrator import ScriptedPolicy
 
-        self.__dict__.setdefault("e", {})[slot] = e
-        self.__dict__.setdefault("demo", {})[slot] = ScriptedPolicy.for_env(env)
+        self.e[slot], self.demo[slot] = e, ScriptedPolicy.for_env(env)
 
     def act(self, slots, episodes, observations):
         return np.asarray([[0, 0, 0, 1] if self.e[s] % 2 == 0 else self.demo[s](o)

@@ -230,7 +230,8 @@ class StackingConfig:
     and 90 would have turned 1 of 817 learned successes into a time-out while cutting 23% of
     the learned policies' steps (most of them are in episodes that time out)."""
     freeze_stop_steps: int = 0
-    """End a learned or scripted policy's episode as the time-out it would become once it has
+    """End a learned or scripted policy's episode as it would have ended run on (a time-out, or
+    a final failure at the task's next failure check) once it has
     executed the same zero-motion action, the grip open, this many steps in a row with nothing
     moving (no block, the gripper and its fingers by more than 0.1 mm over the stretch;
     ``osil.stacking.learning.lockstep``); 0: every episode runs to its limit (the paper's
