@@ -95,6 +95,7 @@ class Outputs:
         self.directory = Path(directory) if directory is not None else figures_dir(scale)
         self.directory.mkdir(parents=True, exist_ok=True)
         self.commit = git_commit()
+        self._written: set[str] = set()  # files this instance wrote (retire_unwritten)
 
     @property
     def smoke(self) -> bool:
@@ -129,6 +130,7 @@ class Outputs:
             entry["policies"] = self.policies
         for file in files:  # one entry per file: see the module docstring
             manifest[file] = entry
+        self._written.update(files)
         text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
         atomic_write_text(path, text)
 
@@ -200,6 +202,32 @@ class Outputs:
             reserved.unlink(missing_ok=True)
         self._record([path.name], "video", self._caption(caption))
         return path
+
+
+    def retire_unwritten(self, prefix: str) -> list[str]:
+        """Remove this notebook's files named ``<prefix>...`` that this instance did not write,
+        with their manifest entries, and return their names.
+
+        For a family of outputs whose members depend on the results (one video per outcome
+        class the evaluation found): a member the run no longer writes would otherwise stay
+        in ``figures/`` from an earlier run, beside the new ones. Files of other notebooks are
+        never touched."""
+        with open(self.directory / ".manifest.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            path = self.directory / MANIFEST
+            manifest = json.loads(path.read_text()) if path.exists() else {}
+            stale = sorted(name for name, entry in manifest.items()
+                           if name.startswith(prefix) and name not in self._written
+                           and entry.get("notebook") == self.notebook)
+            for name in stale:
+                del manifest[name]
+            text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
+            atomic_write_text(path, text)  # the manifest first: never an entry without a file
+            for name in stale:
+                (self.directory / name).unlink(missing_ok=True)
+        for name in stale:
+            print(f"removed {name}: this run did not write it")
+        return stale
 
 
 # Free bytes below which a video write is taken for one that met a full device: ffmpeg, which

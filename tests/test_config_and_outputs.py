@@ -152,6 +152,25 @@ def test_a_table_and_a_figure_of_one_name_keep_both_entries(tmp_path):
     assert text == json.dumps(dict(sorted(manifest.items())), indent=2) + "\n"  # the style
 
 
+def test_a_family_member_a_run_no_longer_writes_is_retired(tmp_path):
+    """One video per outcome class found: a class the new run did not find loses its old file
+    and manifest entry; what the run wrote, other prefixes and other notebooks' files stay."""
+    t = pd.DataFrame({"a": [1.0]})
+    first = Outputs("04_x.ipynb", "small", {"seed": 0}, directory=tmp_path, policies="old")
+    for name in ("video_a", "video_b", "table"):
+        first.save_table(t, name)
+    Outputs("03_x.ipynb", "small", {"seed": 0}, directory=tmp_path).save_table(t, "video_c")
+    second = Outputs("04_x.ipynb", "small", {"seed": 0}, directory=tmp_path, policies="new")
+    second.save_table(t, "video_a")
+    assert second.retire_unwritten("video_") == ["video_b.csv", "video_b.md"]
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert sorted(manifest) == ["table.csv", "table.md", "video_a.csv", "video_a.md",
+                                "video_c.csv", "video_c.md"]
+    assert manifest["video_a.md"]["policies"] == "new"
+    assert not (tmp_path / "video_b.md").exists() and (tmp_path / "video_c.md").exists()
+    assert second.retire_unwritten("video_") == []
+
+
 def test_committed_manifest_lists_exactly_the_committed_files():
     """Every committed figure and table has its provenance entry, and every entry its file."""
     figures = repo_root() / "figures"
