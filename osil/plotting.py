@@ -215,10 +215,11 @@ def learning_curves_table(histories: Mapping, window: int, episodes: int,
     return pd.concat(rows, ignore_index=True)
 
 
-def plot_learning_curves(table: pd.DataFrame, cols: int = 3, xlabel: str = "epoch"):
+def plot_learning_curves(table: pd.DataFrame, cols: int = 3, xlabel: str = "epoch",
+                         unit: str = "epochs"):
     """Appendix Figure 3 from :func:`learning_curves_table`: one panel per N, per
     architecture a colour (training: dotted, test: solid; the smoothed success), one legend
-    for the figure below the panels."""
+    for the figure below the panels, each architecture's budget in ``unit``."""
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
 
@@ -255,11 +256,12 @@ def plot_learning_curves(table: pd.DataFrame, cols: int = 3, xlabel: str = "epoc
     handles = [Line2D([], [], color=colours[a], lw=widths[a], marker="o", mfc="white")
                for a in archs]
     last = table.groupby("architecture")["epoch"].max()
-    labels = [f"{name[a]} (trained {int(last[a])} {xlabel}s; marker: its end)" for a in archs]
+    labels = [f"{name[a]} (trained {int(last[a])} {unit}; marker: its end)" for a in archs]
     handles += [Line2D([], [], color="0.3", ls=":", lw=1.6),
                 Line2D([], [], color="0.3", ls="-", lw=1.6)]
     labels += ["training (seen demonstrations and starts)", "test (unseen)"]
-    fig.legend(handles, labels, loc="lower center", ncol=len(labels) if len(labels) <= 5 else 3,
+    # three columns: one row of five entries is wider than the panels
+    fig.legend(handles, labels, loc="lower center", ncol=min(3, len(labels)),
                fontsize=9, frameon=False, bbox_to_anchor=(0.5, 0.0))
     window = int(table["window"].iloc[0])
     fig.suptitle(f"Success on {per_point(table)} episodes per point"

@@ -266,4 +266,7 @@ def test_appendix_figure_3_from_its_table_has_one_readable_legend():
     (legend,) = fig.legends
     assert legend.texts[0].get_fontsize() >= 9
     assert len(legend.texts) == 4  # two architectures, training and test
+    assert legend.texts[0].get_text().endswith("(trained 8 epochs; marker: its end)")
     assert "100 episodes per point" in fig._suptitle.get_text()
+    fig = PL.plot_learning_curves(table, xlabel="epoch (50 iterations)")
+    assert "(trained 8 epochs;" in fig.legends[0].texts[0].get_text()  # the unit, not the label

@@ -224,6 +224,13 @@ def replay_demonstration(cfg: StackingConfig, split: str, task: str, index: int,
     return frames
 
 
+def _integer_steps(ax):
+    """Steps are whole numbers: no 2.5 on the axis of a short episode."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+
+
 def _stage_lines(ax, steps, horizontal=False):
     for s in steps:
         (ax.axhline if horizontal else ax.axvline)(s - 0.5, color="white", lw=0.8, ls="--")
@@ -292,6 +299,7 @@ def plot_block_attention(watched: Watched, axes=None, copy: int = 0):
     axes[0].figure.colorbar(im, ax=list(axes), label="attention weight", fraction=0.025,
                             pad=0.01)
     axes[-1].set_xlabel("step of the execution (dashed: a stage completed)", fontsize=10)
+    _integer_steps(axes[-1])
     axes[0].set_title(_title(watched, "Attention over the current blocks", shown),
                       fontsize=10)
     return axes
@@ -335,6 +343,7 @@ def plot_demo_attention(watched: Watched, axes=None, copy: int = 0):
                             pad=0.01)
     axes[-1].set_xlabel("step of the execution (y: demonstration frame; dashed: stage ends)",
                         fontsize=10)
+    _integer_steps(axes[-1])
     axes[0].set_title(_title(watched, f"Attention over the downsampled demonstration "
                              f"({len(real)} of its {watched.demo_length} frames)", shown),
                       fontsize=10)
