@@ -15,6 +15,7 @@ overwrite each other's entries. Runs at ``ci`` scale write into a scratch folder
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
 import fcntl
 import json
@@ -106,15 +107,19 @@ class Outputs:
     def _caption(self, caption: str) -> str:
         return f"[{SMOKE_NOTE}] {caption}".rstrip() if self.smoke else caption
 
-    def _record(self, files: list[str], kind: str, caption: str) -> None:
-        # notebooks may run side by side: serialise the manifest's read-modify-write
+    @contextlib.contextmanager
+    def _manifest(self):
+        """The manifest as a dict, written back (sorted, atomically) when the block ends; the
+        read-modify-write holds a lock, since notebooks may run side by side."""
         with open(self.directory / ".manifest.lock", "w") as lock:
             fcntl.flock(lock, fcntl.LOCK_EX)
-            self._record_locked(files, kind, caption)
+            path = self.directory / MANIFEST
+            manifest = json.loads(path.read_text()) if path.exists() else {}
+            yield manifest
+            text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
+            atomic_write_text(path, text)
 
-    def _record_locked(self, files: list[str], kind: str, caption: str) -> None:
-        path = self.directory / MANIFEST
-        manifest = json.loads(path.read_text()) if path.exists() else {}
+    def _record(self, files: list[str], kind: str, caption: str) -> None:
         entry = {
             "kind": kind,
             "files": files,
@@ -128,11 +133,10 @@ class Outputs:
         }
         if self.policies is not None:
             entry["policies"] = self.policies
-        for file in files:  # one entry per file: see the module docstring
-            manifest[file] = entry
+        with self._manifest() as manifest:
+            for file in files:  # one entry per file: see the module docstring
+                manifest[file] = entry
         self._written.update(files)
-        text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
-        atomic_write_text(path, text)
 
     def save_figure(self, fig, name: str, caption: str = "") -> list[Path]:
         """Save a matplotlib figure as ``<name>.png`` and ``<name>.pdf``."""
@@ -203,7 +207,6 @@ class Outputs:
         self._record([path.name], "video", self._caption(caption))
         return path
 
-
     def retire_unwritten(self, prefix: str) -> list[str]:
         """Remove this notebook's files named ``<prefix>...`` that this instance did not write,
         with their manifest entries, and return their names.
@@ -212,20 +215,14 @@ class Outputs:
         class the evaluation found): a member the run no longer writes would otherwise stay
         in ``figures/`` from an earlier run, beside the new ones. Files of other notebooks are
         never touched."""
-        with open(self.directory / ".manifest.lock", "w") as lock:
-            fcntl.flock(lock, fcntl.LOCK_EX)
-            path = self.directory / MANIFEST
-            manifest = json.loads(path.read_text()) if path.exists() else {}
+        with self._manifest() as manifest:
             stale = sorted(name for name, entry in manifest.items()
                            if name.startswith(prefix) and name not in self._written
                            and entry.get("notebook") == self.notebook)
             for name in stale:
                 del manifest[name]
-            text = json.dumps(dict(sorted(manifest.items())), indent=2, default=str) + "\n"
-            atomic_write_text(path, text)  # the manifest first: never an entry without a file
-            for name in stale:
-                (self.directory / name).unlink(missing_ok=True)
-        for name in stale:
+        for name in stale:  # after the manifest: never an entry without its file
+            (self.directory / name).unlink(missing_ok=True)
             print(f"removed {name}: this run did not write it")
         return stale
 
