@@ -72,6 +72,56 @@ def test_one_point_is_no_plateau():
         "train": False, "test": False}
 
 
+def _with_losses(history, losses):
+    """``history`` with an epoch row every 100 iterations up to its last point, the loss of an
+    epoch ``losses(iteration)``: rows between the probe points, as the trainer writes them."""
+    last = int(history["iteration"].max())
+    epochs = pd.DataFrame({"iteration": np.arange(100, last + 1, 100)})
+    epochs["epoch"] = epochs["iteration"] // 100
+    epochs["round"] = 0
+    epochs["loss"] = [losses(int(i)) for i in epochs["iteration"]]
+    points = history.dropna(subset=["probe_train_success"])
+    merged = epochs.merge(points.drop(columns=["epoch", "round"]), on="iteration", how="left")
+    return merged
+
+
+def _noise(i):
+    return 0.01 * ((i // 100) % 3 - 1)  # an epoch-to-epoch wobble of +-0.01
+
+
+def test_the_curve_carries_the_mean_training_loss_of_the_window_before_each_point():
+    hist = _with_losses(_history([(1000, (10, 40), (3, 30)), (2000, (12, 40), (4, 30))]),
+                        lambda i: 3.0 - i / 1000 + _noise(i))
+    curve = EV.learning_curve(hist)
+    pooled = curve[(curve["split"] == "train") & (curve["stages"] == 0)]
+    it = hist["iteration"]
+    for point, got, se in zip(pooled["iteration"], pooled["loss"], pooled["loss_se"]):
+        window = hist.loc[(it > point - EV.LOSS_WINDOW) & (it <= point), "loss"]
+        assert len(window) == EV.LOSS_WINDOW // 100
+        assert got == pytest.approx(window.mean())
+        assert se == pytest.approx(window.std(ddof=1) / np.sqrt(len(window)))
+
+
+@pytest.mark.parametrize("slope, verdict", [(0.0, "plateau"), (0.05, "loss falls")])
+def test_agreeing_points_are_a_plateau_only_while_the_training_loss_stays_flat(slope, verdict):
+    # the probe points agree on both splits; the loss falls by slope per 1 000 iterations
+    points = [(1000, (20, 40), (5, 30)), (2000, (21, 40), (5, 30))]
+    hist = _with_losses(_history(points), lambda i: 2.0 - slope * i / 1000 + _noise(i))
+    curve = EV.learning_curve(hist)
+    assert EV.plateau(curve) == {"train": True, "test": True}  # the points alone agree
+    assert EV.plateau_verdicts(curve) == {"train": verdict, "test": verdict}
+
+
+def test_disagreeing_points_are_changing_and_one_point_gives_no_verdict():
+    hist = _with_losses(_history([(1000, (2, 40), (5, 30)), (2000, (35, 40), (5, 30))]),
+                        lambda i: 2.0 + _noise(i))
+    assert EV.plateau_verdicts(EV.learning_curve(hist)) == {"train": "changing",
+                                                            "test": "plateau"}
+    one = EV.learning_curve(_history([(100, (20, 40), (5, 30))]))
+    assert EV.plateau_verdicts(one) == {"train": "one point", "test": "one point"}
+    assert one["loss"].isna().all()  # a history without losses: no loss, no loss verdict
+
+
 def test_the_round_fields_rename_the_dagger_rounds_but_keep_the_bc_pretraining(
         monkeypatch, tmp_path):
     monkeypatch.setenv("OSIL_CACHE_DIR", str(tmp_path))

@@ -443,39 +443,102 @@ class ProbeCallback(Callback):
 
 _PROBE_COLUMN = re.compile(r"probe_(train|test)(\d*)_success")
 
+# The training loss beside a probe point: the mean of the epoch losses over this many iterations
+# before it (with its standard error over those epochs): a third of the 3 000 iterations between
+# two points at small, so that the windows of two points never overlap, and 10 epochs, enough
+# for a standard error of the epoch-to-epoch noise.
+LOSS_WINDOW = 1000
+
+# The loss falls between two points when it drops by more than this many standard errors of the
+# difference (two one-sided: a fall the epoch noise would give about 2% of the time).
+LOSS_FALL_SE = 2.0
+
+
+def _loss_before(history: pd.DataFrame, iteration: int) -> tuple[float, float]:
+    """(mean, standard error) of the epoch losses in ``(iteration - LOSS_WINDOW, iteration]``;
+    NaN without a loss there (a history without ``loss``)."""
+    if "loss" not in history.columns:
+        return float("nan"), float("nan")
+    it = history["iteration"]
+    losses = history.loc[(it > iteration - LOSS_WINDOW) & (it <= iteration), "loss"].dropna()
+    if losses.empty:
+        return float("nan"), float("nan")
+    se = float(losses.std(ddof=1) / np.sqrt(len(losses))) if len(losses) > 1 else float("nan")
+    return float(losses.mean()), se
+
 
 def learning_curve(history: pd.DataFrame) -> pd.DataFrame:
     """Long table of a history's probe points (:class:`ProbeCallback`): one row per (iteration,
-    split, stages) with ``success``, ``episodes``, the 95% interval ``lo`` / ``hi`` and the
-    ``round``; ``stages`` 0 is the split's pooled row (all its stage counts)."""
+    split, stages) with ``success``, ``episodes``, the 95% interval ``lo`` / ``hi``, the
+    ``round``, and the training loss over the :data:`LOSS_WINDOW` iterations before the point
+    (``loss``, its standard error ``loss_se``); ``stages`` 0 is the split's pooled row (all its
+    stage counts)."""
     rows = []
     for _, r in history.iterrows():
+        loss = None
         for c in history.columns:
             m = _PROBE_COLUMN.fullmatch(c)
             if m is None or pd.isna(r.get(c)):
                 continue
+            if loss is None:
+                loss = _loss_before(history, int(r["iteration"]))
             n = int(r[c.replace("_success", "_episodes")])
             lo, hi = Rate(round(float(r[c]) * n), n).interval
             rows.append({"iteration": int(r["iteration"]), "round": int(r.get("round", 0)),
                          "split": m.group(1), "stages": int(m.group(2) or 0),
-                         "success": float(r[c]), "episodes": n, "lo": lo, "hi": hi})
-    cols = ["iteration", "round", "split", "stages", "success", "episodes", "lo", "hi"]
+                         "success": float(r[c]), "episodes": n, "lo": lo, "hi": hi,
+                         "loss": loss[0], "loss_se": loss[1]})
+    cols = ["iteration", "round", "split", "stages", "success", "episodes", "lo", "hi", "loss",
+            "loss_se"]
     return (pd.DataFrame(rows, columns=cols)
             .sort_values(["split", "stages", "iteration"], ignore_index=True))
+
+
+def _last_two(curve: pd.DataFrame):
+    """Per split, its pooled curve's last two points (None with fewer than two)."""
+    for split, g in curve[curve["stages"] == 0].groupby("split"):
+        g = g.sort_values("iteration")
+        yield split, (None if len(g) < 2 else (g.iloc[-2], g.iloc[-1]))
+
+
+def _points_agree(a, b) -> bool:
+    return bool(a["lo"] <= b["success"] <= a["hi"] and b["lo"] <= a["success"] <= b["hi"])
+
+
+def _loss_falls(a, b) -> bool:
+    """Whether the training loss fell from point ``a`` to point ``b`` by more than
+    :data:`LOSS_FALL_SE` standard errors (False where either lacks a loss)."""
+    la, lb = a.get("loss", np.nan), b.get("loss", np.nan)
+    sa, sb = a.get("loss_se", np.nan), b.get("loss_se", np.nan)
+    if not np.isfinite([la, lb, sa, sb]).all():
+        return False
+    return bool(la - lb > LOSS_FALL_SE * np.hypot(sa, sb))
 
 
 def plateau(curve: pd.DataFrame) -> dict[str, bool]:
     """Per split, whether the last two points of the pooled curve (``stages`` 0 of
     :func:`learning_curve`) agree: each one's success lies in the other's 95% interval. A split
-    with fewer than two points is not at a plateau."""
+    with fewer than two points is not at a plateau. :func:`plateau_verdicts` adds the training
+    loss."""
+    return {split: last is not None and _points_agree(*last)
+            for split, last in _last_two(curve)}
+
+
+def plateau_verdicts(curve: pd.DataFrame) -> dict[str, str]:
+    """Per split: ``"plateau"`` when its last two pooled points agree (:func:`plateau`) and the
+    training loss between them did not fall (:func:`_loss_falls`); ``"loss falls"`` when the
+    points agree but the loss still falls (the probe's intervals are too wide to see the
+    learning that goes on); ``"changing"`` when the points disagree; ``"one point"`` with fewer
+    than two. Across a DAgger round the training data grow, so there the loss compares the fit
+    to two different datasets: a fall still says the network goes on fitting."""
     out = {}
-    for split, g in curve[curve["stages"] == 0].groupby("split"):
-        g = g.sort_values("iteration")
-        if len(g) < 2:
-            out[split] = False
-            continue
-        a, b = g.iloc[-2], g.iloc[-1]
-        out[split] = bool(a["lo"] <= b["success"] <= a["hi"] and b["lo"] <= a["success"] <= b["hi"])
+    for split, last in _last_two(curve):
+        if last is None:
+            out[split] = "one point"
+        elif not _points_agree(*last):
+            out[split] = "changing"
+        else:
+            out[split] = "loss falls" if _loss_falls(*last) else "plateau"
     return out
 
 
@@ -495,7 +558,8 @@ def stagewise_curves(history: pd.DataFrame) -> pd.DataFrame:
 __all__ = [
     "NetSpec", "PART_EPISODES", "ProbeCallback", "ScriptedSpec", "StagewiseCallback",
     "ZeroSpec", "evaluate", "episodes_per_cell", "evaluate_stagewise", "learning_curve",
-    "make_episodes", "outcome_breakdown", "plateau", "probe_episodes",
+    "LOSS_FALL_SE", "LOSS_WINDOW", "make_episodes", "outcome_breakdown", "plateau",
+    "plateau_verdicts", "probe_episodes",
     "run_episodes", "run_episodes_in_parts", "stagewise_curves",
     "stagewise_episodes", "success_table",
 ]

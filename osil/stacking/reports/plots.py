@@ -232,6 +232,15 @@ def plot_demonstrator_success(table: pd.DataFrame, ax=None):
     return ax
 
 
+# The panel titles of the learning curve, by ``evaluation.plateau_verdicts``.
+VERDICT_TITLES = {
+    "plateau": "at a plateau (last two points agree, training loss flat)",
+    "loss falls": "still learning (points agree, training loss falls)",
+    "changing": "still changing (last two points disagree)",
+    "one point": "one point: no verdict",
+}
+
+
 def plot_learning_curve(curve: pd.DataFrame, bc_iterations: int | None = None, axes=None,
                         method: str = "dagger"):
     """The full-demonstration policy's learning curve (``evaluation.learning_curve``): success
@@ -240,13 +249,14 @@ def plot_learning_curve(curve: pd.DataFrame, bc_iterations: int | None = None, a
     (thin, one colour and marker each); the paper's final number for each stage count
     (``method``'s column of Tables 3-4) as a hollow marker at the right edge, in the legend;
     a dotted line where BC ends and the DAgger rounds begin (``bc_iterations``). Each panel's
-    title says whether its last two pooled points agree (``evaluation.plateau``)."""
+    title gives its plateau verdict (``evaluation.plateau_verdicts``: the last two pooled points
+    and the training loss between them)."""
     import matplotlib.pyplot as plt
 
     from osil.plotting import qualitative_colours
-    from osil.stacking.learning.evaluation import plateau
+    from osil.stacking.learning.evaluation import plateau_verdicts
 
-    at_plateau = plateau(curve)
+    verdicts = plateau_verdicts(curve)
     stages = sorted(s for s in curve["stages"].unique() if s > 0)
     colour_of = dict(zip(stages, qualitative_colours(len(stages))))
     marker_of = dict(zip(stages, MARKERS))
@@ -279,8 +289,7 @@ def plot_learning_curve(curve: pd.DataFrame, bc_iterations: int | None = None, a
             ax.axvline(bc_iterations / 1000, color="grey", ls=":", lw=1)
             ax.text(bc_iterations / 1000, 101, " DAgger rounds", fontsize=8, color="grey",
                     va="bottom")
-        verdict = ("last two points agree" if at_plateau.get(split)
-                   else "still changing (last two points disagree)")
+        verdict = VERDICT_TITLES[verdicts.get(split, "one point")]
         ax.set_title(f"{'Training' if split == 'train' else 'Test'} tasks: {verdict}",
                      fontsize=10)
         ax.set_xlabel("training iterations (thousands)")
