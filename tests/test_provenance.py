@@ -306,7 +306,7 @@ def _layout_demos(layout: str, n: int) -> list:
 @pytest.mark.parametrize("head", ["discrete", "continuous"])
 def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch(head):
     """DAgger rollouts (temporal dropout, expert mixing, placements, the policy's actions) of a
-    briefly trained policy whose episodes end in different ways: identical episode by episode
+    briefly trained policy whose episodes end at different steps: identical episode by episode
     and action by action with 1 or 2 workers and 1, 3 or 8 environments in lockstep. Two faults
     this catches: one dropout generator per worker's chunk (the chunks differ with the number
     of workers), and float32 acting, whose rounding depends on the batch (the l2 head's actions
@@ -324,6 +324,9 @@ def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch(head)
                       device="cpu")
     trainer.fit(60, progress=False)
     eps = EV.make_episodes(demos, 4, seed=3)
+    for ep in eps[1::2]:  # every other episode times out early, so that some environments of a
+        ep["steps_per_stage"] = 30  # lockstep batch end while the others run on, whatever the
+        # briefly trained policy does on this machine's arithmetic
     spec = EV.NetSpec.from_net(trainer.model, copies=4, seed=11)
     runs = {}
     for workers, batch in ((1, 8), (2, 8), (1, 1), (1, 3)):
@@ -332,7 +335,7 @@ def test_rollouts_are_the_same_on_any_number_of_workers_and_lockstep_batch(head)
         runs[(workers, batch)] = rows
     ref = runs[(1, 8)]
     outcomes = [r["outcome"] for r in ref]
-    assert len(set(outcomes)) > 1, outcomes  # episodes that end in different ways
+    assert len({r["steps"] for r in ref}) > 1, outcomes  # episodes that end at different steps
     for key, rows in runs.items():
         assert [r["outcome"] for r in rows] == outcomes, key
         assert [r["steps"] for r in rows] == [r["steps"] for r in ref], key
