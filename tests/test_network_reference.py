@@ -121,35 +121,44 @@ def computed() -> dict:
     return reference_outputs()
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_training_losses_equal_the_reference(computed, case):
-    want = json.loads(FIXTURE.read_text())[case]["losses"]
-    got = computed[case]["losses"]
+def _assert_losses_agree(got, want):
     np.testing.assert_allclose(got[0], want[0], rtol=LOSS_RTOL, atol=0)
     np.testing.assert_allclose(got[1:], want[1:], rtol=LATER_LOSS_RTOL, atol=0)
 
 
-@pytest.mark.parametrize("case", list(CASES))
-def test_greedy_actions_equal_the_reference(computed, case):
-    want = np.asarray(json.loads(FIXTURE.read_text())[case]["actions"])
-    got = np.asarray(computed[case]["actions"])
-    if CASES[case][1] == "discrete":
+def _assert_actions_agree(got, want, head: str):
+    got, want = np.asarray(got), np.asarray(want)
+    if head == "discrete":
         np.testing.assert_array_equal(got, want)  # bin centres: a changed bin is a changed act
     else:
         np.testing.assert_allclose(got, want, rtol=0, atol=L2_ACTION_ATOL)
 
 
+@pytest.mark.parametrize("case", list(CASES))
+def test_training_losses_equal_the_reference(computed, case):
+    _assert_losses_agree(computed[case]["losses"], json.loads(FIXTURE.read_text())[case]["losses"])
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_greedy_actions_equal_the_reference(computed, case):
+    _assert_actions_agree(computed[case]["actions"],
+                          json.loads(FIXTURE.read_text())[case]["actions"], CASES[case][1])
+
+
 def test_the_reference_implementation_still_gives_the_fixture():
     """The kept reference path (what the benchmarks time as "before") reproduces the saved
-    outputs exactly: the fixture and the reference describe one implementation."""
+    outputs: the fixture and the reference describe one implementation. Bit for bit on the CPU
+    that wrote the fixture; on another, whose BLAS kernels sum in another order (seen: the first
+    losses 1.6e-7 relative apart on an AVX-512 machine), within the tolerances the fused
+    implementation is held to."""
     from osil.stacking.learning.network import reference_implementation
 
     with reference_implementation():
         ref = reference_outputs()
     want = json.loads(FIXTURE.read_text())
     for case in CASES:
-        np.testing.assert_array_equal(ref[case]["losses"], want[case]["losses"])
-        np.testing.assert_array_equal(ref[case]["actions"], want[case]["actions"])
+        _assert_losses_agree(ref[case]["losses"], want[case]["losses"])
+        _assert_actions_agree(ref[case]["actions"], want[case]["actions"], CASES[case][1])
 
 
 def test_the_reference_sees_a_changed_network(computed):
