@@ -290,7 +290,8 @@ def plot_learning_curve(curve: pd.DataFrame, bc_iterations: int | None = None, a
             ax.text(bc_iterations / 1000, 101, " DAgger rounds", fontsize=8, color="grey",
                     va="bottom")
         verdict = VERDICT_TITLES[verdicts.get(split, "one point")]
-        ax.set_title(f"{'Training' if split == 'train' else 'Test'} tasks: {verdict}",
+        # Two lines: the verdict is longer than half the figure's width.
+        ax.set_title(f"{'Training' if split == 'train' else 'Test'} tasks:\n{verdict}",
                      fontsize=10)
         ax.set_xlabel("training iterations (thousands)")
         ax.set_ylim(-3, 108)
