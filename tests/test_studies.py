@@ -694,3 +694,38 @@ def test_figure_a5_redraws_from_its_saved_table(tmp_path):
     g = sweep[(sweep.copies == 5) & (sweep.stages == 2)]
     assert back.loc[(5, 2), "episodes"] == len(g)
     assert back.loc[(5, 2), "success"] == pytest.approx(g.success.mean())
+
+
+def test_figure_a5_draws_a_size_that_succeeds_everywhere():
+    """A size at 100% in every cell (the Wilson upper end one float step below 1) draws, with
+    zero-length upper bars, instead of matplotlib rejecting a negative error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sweep = pd.DataFrame([{"task": f"t{s}", "episode": e, "start_stage": 0, "stages": s,
+                           "copies": k, "success": True}
+                          for s in (1, 2, 3) for e in range(102) for k in (1, 10)])
+    table = ensembles.ensemble_figure_table(sweep)
+    assert (table["ci_high"] < table["success"]).all()  # 102 episodes: 1 - 1e-16 (precondition)
+    ax = ensembles.plot_ensembles(table)
+    ours = [c.lines[0] for c in ax.containers if "ours" in str(c.get_label())]
+    assert len(ours) == 2 and all(np.allclose(line.get_xydata()[:, 1], 100) for line in ours)
+    plt.close(ax.figure)
+
+
+def test_figure_6_draws_relabellings_that_all_succeed():
+    """Relabellings at 100% (upper end one float step below 1) draw with zero-length bars."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rel = pd.DataFrame([{"layout": lay, "success": True}
+                        for lay in ("abcd", "bacd") for _ in range(102)])
+    table = relabelling.relabelling_table(rel)
+    assert (table["ci_high"] < table["success"]).all()  # the round-off (precondition)
+    ax = relabelling.plot_relabellings(table)
+    assert np.allclose([p.get_height() for p in ax.patches[:2]], 100)
+    plt.close(ax.figure)

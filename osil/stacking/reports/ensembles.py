@@ -13,7 +13,7 @@ import numpy as np
 import pandas as pd
 
 from osil.io import load_pickle
-from osil.plotting import rate_fraction_cell
+from osil.plotting import interval_errorbars, rate_fraction_cell
 from osil.significance import paired_difference
 from osil.stacking.config import StackingConfig
 from osil.stacking.data import splits
@@ -148,8 +148,8 @@ def ensemble_pairs_table(pairs: pd.DataFrame, reference_copies: int = 1) -> pd.D
 
 def _errorbar(ax, x, t, label, color, marker="o", offset=0.0):
     y = 100 * t["success"].to_numpy()
-    lo, hi = 100 * t["ci_low"].to_numpy(), 100 * t["ci_high"].to_numpy()
-    ax.errorbar(np.asarray(x, float) + offset, y, yerr=[y - lo, hi - y], fmt=marker + "-",
+    err = interval_errorbars(t["success"], t["ci_low"], t["ci_high"])
+    ax.errorbar(np.asarray(x, float) + offset, y, yerr=err, fmt=marker + "-",
                 color=color, capsize=2, lw=1, ms=4, label=label)
 
 

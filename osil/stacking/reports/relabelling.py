@@ -85,8 +85,9 @@ def plot_relabellings(table: pd.DataFrame, ax=None, paper: bool = True):
     ax = ax or plt.subplots(figsize=(9, 3.4))[1]
     x = np.arange(len(table))
     y = 100 * table["success"].to_numpy()
-    err = [y - 100 * table["ci_low"].to_numpy(), 100 * table["ci_high"].to_numpy() - y]
-    from osil.plotting import OKABE_ITO, PAPER_MARK
+    from osil.plotting import OKABE_ITO, PAPER_MARK, interval_errorbars
+
+    err = interval_errorbars(table["success"], table["ci_low"], table["ci_high"])
 
     ax.bar(x, y, color=OKABE_ITO["blue"], label="ours (95% interval)")
     ax.errorbar(x, y, yerr=err, fmt="none", ecolor="black", capsize=2, lw=1)
