@@ -42,17 +42,18 @@ def figures_dir(scale: str) -> Path:
 
 def git_commit() -> str:
     """The current commit (with ``-dirty`` if the tree has uncommitted changes outside
-    ``figures/`` and ``notebooks/executed/``), or 'unknown'."""
+    ``figures/``, ``notebooks/executed/`` and ``policies/``), or 'unknown'."""
     try:
         root = repo_root()
         sha = subprocess.run(
             ["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
-            # a run's outputs do not make the code dirty: figures/ with its manifest, and the
-            # executed copy that papermill rewrites cell by cell while the notebook runs
+            # a run's outputs do not make the code dirty: figures/ with its manifest, the
+            # executed copy that papermill rewrites cell by cell while the notebook runs, and
+            # the policies notebook 03 ships (a rerun over uncommitted ones finds them changed)
             ["git", "status", "--porcelain", "--untracked-files=no", "--", ".",
-             ":(exclude)figures", ":(exclude)notebooks/executed"],
+             ":(exclude)figures", ":(exclude)notebooks/executed", ":(exclude)policies"],
             cwd=root, capture_output=True, text=True, check=True,
         ).stdout.strip()
         return sha + ("-dirty" if dirty else "")

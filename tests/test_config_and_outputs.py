@@ -247,8 +247,9 @@ def test_reference_tables_cover_the_paper():
 
 
 def test_the_recorded_commit_is_dirty_for_code_changes_not_for_figures(tmp_path, monkeypatch):
-    """A rerun over uncommitted figures (their manifest is tracked) and over the executed copy
-    papermill is writing still records a clean commit; an edited source does not."""
+    """A rerun over uncommitted figures (their manifest is tracked), over the executed copy
+    papermill is writing and over shipped policies still records a clean commit; an edited
+    source does not."""
     import subprocess
 
     from osil import figures as F
@@ -261,12 +262,15 @@ def test_the_recorded_commit_is_dirty_for_code_changes_not_for_figures(tmp_path,
     (tmp_path / "figures" / "manifest.json").write_text("{}")
     (tmp_path / "notebooks" / "executed").mkdir(parents=True)
     (tmp_path / "notebooks" / "executed" / "03.ipynb").write_text("{}")
+    (tmp_path / "policies" / "stacking").mkdir(parents=True)
+    (tmp_path / "policies" / "stacking" / "card.json").write_text("{}")
     (tmp_path / "code.py").write_text("x = 1\n")
     git("add", ".")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "init")
     monkeypatch.setattr(F, "repo_root", lambda: tmp_path)
     (tmp_path / "figures" / "manifest.json").write_text('{"a": 1}')
     (tmp_path / "notebooks" / "executed" / "03.ipynb").write_text('{"cells": []}')
+    (tmp_path / "policies" / "stacking" / "card.json").write_text('{"run": "r"}')
     assert not F.git_commit().endswith("-dirty")
     (tmp_path / "code.py").write_text("x = 2\n")
     assert F.git_commit().endswith("-dirty")
