@@ -1,11 +1,14 @@
-"""BC's budget measured past the preset: the full-demonstration BC policy continued beyond
-``bc_iterations`` in steps, each checkpoint on the main evaluation's short training cells.
+"""BC's budget measured past the preset: a policy's BC pre-training (the full demonstration's
+by default) continued beyond ``bc_iterations`` in steps, each checkpoint on the main
+evaluation's short training cells.
 
     python benchmarks/stacking_bc_budget.py --scale small --to 36000 --step 3000
     python benchmarks/stacking_bc_budget.py --scale small --from 12000 --to 24000
+    python benchmarks/stacking_bc_budget.py --scale small --method final_state --to 36000
 
-Starts from the BC checkpoint of the scale's run (round 0 of ``dagger``'s training, as notebook
-03 or ``training.train_method`` leaves it at ``bc_iterations``; with ``--from``, of the run of
+Starts from the BC checkpoint of the scale's run (round 0 of ``--method``'s training: ``bc``,
+which is also ``dagger``'s, ``snapshot`` or ``final_state``, as notebook 03 or
+``training.train_method`` leaves it at ``bc_iterations``; with ``--from``, of the run of
 the preset with that many BC iterations; trained first if missing) and continues
 it, weights, optimiser, weight average and sampler state alike, so that every checkpoint is the
 one a preset with that many BC iterations would train with the same seed. The continued
@@ -38,21 +41,22 @@ from osil.stacking.learning.training import load_data, train_method
 from osil.stats import Rate
 from osil.train import Trainer
 
-METHOD = "bc"  # round 0 of the full-demonstration policy: BC, and DAGGER's pre-training
+# the methods with a BC pre-training of their own (DAGGER's is BC's: the same round 0)
+METHODS = ("bc", "snapshot", "final_state")
 
 
-def _trainer(run: Run, data, path) -> Trainer:
-    """A round-0 trainer of ``run``'s BC policy saving to ``path`` (resuming from it), built as
-    ``training.train_method`` builds it."""
+def _trainer(run: Run, data, path, method: str) -> Trainer:
+    """A round-0 trainer of ``run``'s ``method`` policy saving to ``path`` (resuming from it),
+    built as ``training.train_method`` builds it."""
     cfg = run.cfg
-    nc = run.net_config(METHOD)
-    cond = run.stem(METHOD) if nc.action_head != "continuous" else nc.conditioning  # seeds
+    nc = run.net_config(method)
+    cond = run.stem(method) if nc.action_head != "continuous" else nc.conditioning  # seeds
     seed = seed_for(cfg.seed, cond, "round", 0)
     sampler = PairSampler(data.train, cfg.batch_tasks, cfg.pairs_per_demo,
                           grouping=cfg.batch_grouping)
     net = build_net(nc, data.train, seed, cfg.batch_tasks, cfg.pairs_per_demo)
     return Trainer(net, make_batch_fn(sampler), loss_fn, seed=seed, device=training_device(),
-                   meta=run.model_meta(METHOD, 0), checkpoint_path=path,
+                   meta=run.model_meta(method, 0), checkpoint_path=path,
                    iterations_per_epoch=cfg.iterations_per_epoch, checkpoint_every=1,
                    ema_decay=cfg.ema_decay)
 
@@ -74,6 +78,8 @@ def main(argv=None) -> pd.DataFrame:
                     help="start from the run with this many BC iterations (default: the "
                     "preset's bc_iterations)")
     ap.add_argument("--to", type=int, required=True, help="continue BC to this many iterations")
+    ap.add_argument("--method", default="bc", choices=METHODS,
+                    help="whose BC pre-training (default: bc, which is DAGGER's too)")
     ap.add_argument("--step", type=int, default=3000, help="iterations between checkpoints")
     ap.add_argument("--max-stages", type=int, default=2,
                     help="evaluate the training cells of 1 .. this many stages")
@@ -89,9 +95,10 @@ def main(argv=None) -> pd.DataFrame:
         ap.error(f"--step must be a multiple of iterations_per_epoch "
                  f"({cfg.iterations_per_epoch}): checkpoints are written at epoch ends")
     data = load_data(run)
-    own = run.checkpoint_path(METHOD, 0)
-    if not own.exists():  # the run's BC, as notebook 03 trains it
-        train_method(run, METHOD, data)
+    method = args.method
+    own = run.checkpoint_path(method, 0)
+    if not own.exists():  # the run's BC pre-training, as notebook 03 trains it
+        train_method(run, method, data)
     folder = cache_dir() / "stacking" / "bc_budget" / run.dir.name
     folder.mkdir(parents=True, exist_ok=True)
     episodes = _short_cells(run, data, args.max_stages)
@@ -99,19 +106,19 @@ def main(argv=None) -> pd.DataFrame:
     out = []
     previous = own
     for it in targets:
-        path = own if it == cfg.bc_iterations else folder / f"{run.stem(METHOD)}_it{it}.pt"
+        path = own if it == cfg.bc_iterations else folder / f"{run.stem(method)}_it{it}.pt"
         t0 = time.perf_counter()
         if not path.exists():
             tmp = folder / f".{path.name}.start"
             shutil.copyfile(previous, tmp)  # continue from the last checkpoint
-            trainer = _trainer(run, data, tmp)
+            trainer = _trainer(run, data, tmp, method)
             trainer.fit(it, progress=False, desc=f"bc to {it}")
             tmp.replace(path)
         train_s = time.perf_counter() - t0
-        trainer = _trainer(run, data, path)
+        trainer = _trainer(run, data, path, method)
         hist = trainer.history
         window = hist[hist["iteration"] > it - evaluation.LOSS_WINDOW]["loss"]
-        spec = experiment.policy_spec(run, METHOD, trainer.eval_model)
+        spec = experiment.policy_spec(run, method, trainer.eval_model)
         t0 = time.perf_counter()
         rows = cached_pickle(folder / f"{path.stem}_eval_{len(episodes)}.pkl",
                              lambda parts, spec=spec: evaluation.run_episodes_in_parts(
@@ -128,7 +135,8 @@ def main(argv=None) -> pd.DataFrame:
                         "train_s": round(train_s), "eval_s": round(eval_s)})
         previous = path
     table = pd.DataFrame(out)
-    print(f"BC of run {run.dir.name} ({args.scale}), main-evaluation episodes of the training "
+    print(f"{method}'s BC pre-training, run {run.dir.name} ({args.scale}), main-evaluation "
+          f"episodes of the training "
           f"tasks with <= {args.max_stages} stages:")
     print(table.to_string(index=False))
     return table
