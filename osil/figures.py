@@ -152,7 +152,10 @@ class Outputs:
         paths = []
         for ext in ("png", "pdf"):
             buf = io.BytesIO()
-            fig.savefig(buf, format=ext, dpi=150, bbox_inches="tight")
+            # no creation date in the PDF: a rerun that draws the same figure writes the same
+            # bytes, so git shows only figures whose content changed
+            meta = {"CreationDate": None} if ext == "pdf" else None
+            fig.savefig(buf, format=ext, dpi=150, bbox_inches="tight", metadata=meta)
             path = self.directory / f"{name}.{ext}"
             atomic_write_bytes(path, buf.getvalue())
             paths.append(path)

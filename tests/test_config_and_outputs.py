@@ -274,3 +274,26 @@ def test_the_recorded_commit_is_dirty_for_code_changes_not_for_figures(tmp_path,
     assert not F.git_commit().endswith("-dirty")
     (tmp_path / "code.py").write_text("x = 2\n")
     assert F.git_commit().endswith("-dirty")
+
+
+def test_a_figure_drawn_again_writes_the_same_bytes(tmp_path, monkeypatch):
+    """The PDF carries no creation date: the same figure saved a second later is byte for byte
+    the file it was, so a cached rerun leaves the committed figures unchanged."""
+    import time
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out = Outputs("99_test.ipynb", "small", {"seed": 0}, directory=tmp_path)
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    out.save_figure(fig, "fig")
+    first = {ext: (tmp_path / f"fig.{ext}").read_bytes() for ext in ("png", "pdf")}
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)  # matplotlib's fixed date, if set
+    time.sleep(1.1)  # the PDF's date has a resolution of a second
+    out.save_figure(fig, "fig")
+    plt.close(fig)
+    for ext, data in first.items():
+        assert (tmp_path / f"fig.{ext}").read_bytes() == data, ext
