@@ -136,8 +136,7 @@ def main(argv=None) -> pd.DataFrame:
         previous = path
     table = pd.DataFrame(out)
     print(f"{method}'s BC pre-training, run {run.dir.name} ({args.scale}), main-evaluation "
-          f"episodes of the training "
-          f"tasks with <= {args.max_stages} stages:")
+          f"episodes of the training tasks with <= {args.max_stages} stages:")
     print(table.to_string(index=False))
     return table
 

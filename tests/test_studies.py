@@ -715,7 +715,7 @@ def test_figure_a5_draws_a_size_that_succeeds_everywhere():
     plt.close(ax.figure)
 
 
-def test_figure_6_draws_relabellings_that_all_succeed():
+def test_figure_a4_draws_relabellings_that_all_succeed():
     """Relabellings at 100% (upper end one float step below 1) draw with zero-length bars."""
     import matplotlib
 
