@@ -1,5 +1,6 @@
 """The fused additive-attention scoring (osil/nn/scoring.py) against the plain torch
-composition it replaces: values, gradients, the small-input path and its scratch memory."""
+composition it replaces: values, gradients, the small-input path and its scratch memory; the
+softmax over short axes against torch's."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import pytest
 import torch
 
 from osil.nn import scoring
-from osil.nn.scoring import additive_logits, fast_tanh
+from osil.nn.scoring import additive_logits, fast_tanh, softmax_last
 
 # (q shape, c shape): the neighbourhood attention (every block i against every block j), the
 # temporal attention over observations grouped per demonstration, a plain same-shape pair
@@ -88,3 +89,28 @@ def test_fast_tanh_is_tanh_to_float32_rounding():
     err = (fast_tanh(x).double() - torch.tanh(x.double())).abs()
     assert float(err.max()) < 3e-7
     assert float(fast_tanh(torch.tensor([0.0]))) == 0.0
+
+
+@pytest.mark.parametrize("n", [1, 2, 7, 9, 15])
+def test_the_short_axis_softmax_equals_torchs_values_and_gradients(n):
+    """Masked logits (-1e9, as the attentions write them) included, and a row with every
+    element masked (uniform weights, as torch gives)."""
+    g = torch.Generator().manual_seed(n)
+    x = torch.randn(4, 3, 2, n, generator=g) * 4.0
+    x[0, 0, :, n // 2] = -1e9
+    x[1, 2, 1, :] = -1e9
+    x.requires_grad_()
+    grad = torch.randn(x.shape, generator=g)
+    got, want = softmax_last(x), torch.softmax(x, -1)
+    assert "ShortSoftmax" in type(got.grad_fn).__name__
+    torch.testing.assert_close(got, want, rtol=0, atol=3e-7)
+    g_got, = torch.autograd.grad(got, x, grad)
+    g_want, = torch.autograd.grad(want, x, grad)
+    torch.testing.assert_close(g_got, g_want, rtol=1e-5, atol=1e-6)
+    with torch.no_grad():
+        torch.testing.assert_close(softmax_last(x), want, rtol=0, atol=3e-7)
+
+
+def test_a_long_axis_takes_torchs_softmax():
+    x = torch.randn(3, scoring._SHORT_SOFTMAX_MAX + 1, requires_grad=True)
+    assert "SoftmaxBackward" in type(softmax_last(x).grad_fn).__name__

@@ -22,6 +22,9 @@ is within ~2e-7 of ``tanh(x)`` (torch's ``tanh`` within 3e-8), so logits and gra
 ~1e-6 relative (``tests/test_scoring.py``). ``fused=False`` gives the plain torch composition
 (``torch.tanh`` and autograd), kept as the reference the tests and
 ``benchmarks/stacking_policy.py`` compare against.
+
+:func:`softmax_last` is the softmax that follows the scoring when it runs over a few elements (a
+layout's blocks, a dimension's bins), where torch's CPU kernel is slow.
 """
 
 from __future__ import annotations
@@ -122,6 +125,42 @@ class _AdditiveLogits(torch.autograd.Function):
         return gq, gc, gv
 
 
+# torch's CPU softmax runs its vector loop along the softmax axis: on an axis shorter than the
+# vector width (a handful of blocks, 15 bins) it falls back to scalar code, 3-5x slower than five
+# whole-tensor ops (max, subtract, exp, sum, divide), forward and backward alike; from 16
+# elements on (a full AVX-512 vector) torch's own kernel is faster, and on a GPU its one kernel
+# beats five
+_SHORT_SOFTMAX_MAX = 15
+
+
+class _ShortSoftmax(torch.autograd.Function):
+    """Softmax over the last axis from whole-tensor ops, with its backward written out."""
+
+    @staticmethod
+    def forward(ctx, x: Tensor) -> Tensor:
+        w = torch.sub(x, x.amax(-1, keepdim=True)).exp_()  # (..., N)
+        w.div_(w.sum(-1, keepdim=True))  # (..., N)
+        ctx.save_for_backward(w)
+        return w
+
+    @staticmethod
+    def backward(ctx, grad: Tensor) -> Tensor:
+        (w,) = ctx.saved_tensors  # (..., N)
+        gw = grad * w  # (..., N)
+        return gw.sub_(w * gw.sum(-1, keepdim=True))  # w (g - <g, w>)
+
+
+def softmax_last(x: Tensor) -> Tensor:
+    """``torch.softmax(x, -1)``, from whole-tensor ops when the last axis is short (see
+    ``_SHORT_SOFTMAX_MAX``) on a CPU; within ~2e-7 of torch's values and gradients."""
+    if x.shape[-1] > _SHORT_SOFTMAX_MAX or x.device.type != "cpu":
+        return torch.softmax(x, -1)
+    if torch.is_grad_enabled() and x.requires_grad:
+        return _ShortSoftmax.apply(x)
+    w = torch.sub(x, x.amax(-1, keepdim=True)).exp_()  # (..., N)
+    return w.div_(w.sum(-1, keepdim=True))
+
+
 def fast_tanh(x: Tensor) -> Tensor:
     """``tanh(x)`` as ``2 sigmoid(2x) - 1`` (differentiable; within ~2e-7 of ``torch.tanh``)."""
     return torch.sigmoid(x * 2.0) * 2.0 - 1.0
@@ -141,4 +180,4 @@ def additive_logits(q: Tensor, c: Tensor, v: Tensor, fused: bool = True) -> Tens
     return _logits(_sigmoid_of_sum(q, c, scratch=True), v)  # nothing to differentiate
 
 
-__all__ = ["additive_logits", "fast_tanh"]
+__all__ = ["additive_logits", "fast_tanh", "softmax_last"]

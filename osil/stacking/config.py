@@ -351,20 +351,23 @@ def _stacking_presets() -> dict[str, StackingConfig]:
     # - stage-wise points: 20 one-stage episodes per stage index, not per task and stage.
     # - eval_steps_per_stage 90: episodes that time out are most of the evaluation's steps,
     #   and successes take <= 75 steps a stage in 99 of 100 (the field's docstring).
-    # - learning curve: a probe point every 3 000 iterations (8 in BC, one per DAgger round),
+    # - learning curve: a probe point every 3 000 iterations (12 in BC, one per DAgger round),
     #   10 episodes per cell (140 a point; the pooled split intervals decide the plateau).
     # - freeze_stop_steps 20: a policy still for 20 steps stays still (the field's docstring).
-    # - bc_iterations 24 000: at 12 000 the BC probe points agreed, but the training loss was
+    # - bc_iterations 36 000: at 12 000 the BC probe points agreed, but the training loss was
     #   still falling in the last DAgger round after them (1.635 to 1.546), and 12 000 more
     #   BC iterations on the recentring labels (DemoParams(recenter_tol=0.02)) took one-stage
     #   success from 9% to 64% (n = 100 each): the probe's intervals hid learning that was
     #   going on (evaluation.plateau_verdicts adds the loss; docs/long_horizons.md, "The
-    #   learning curve").
+    #   learning curve"). At 24 000 the loss was still falling, and Snapshot's and Final
+    #   state's BC continued to 36 000 went from 86 / 80% to 100 / 99% and from 89 / 66% to
+    #   99 / 93% at one / two training stages (n = 100 each; docs/long_horizons.md, "Why
+    #   Snapshot and Final state fell"); the faster network pays for part of the 12 000 more.
     # - dagger_rounds 3: the last two probe points of the DAgger rounds agreed from round 2 to
     #   round 3, which settled the training probe without lifting the longer tasks. The
     #   evaluation time the freeze stop saves pays for the third round.
     small = StackingConfig(
-        bc_iterations=24_000, dagger_rounds=3, dagger_iterations=3_000,
+        bc_iterations=36_000, dagger_rounds=3, dagger_iterations=3_000,
         dagger_episodes_per_task=2, stagewise_every_epochs=30, stagewise_episodes_per_stage=20,
         eval_episodes_per_task=1, eval_min_episodes_per_cell=100, eval_dagger_rounds=False,
         round_eval_episodes_per_task=1, round_eval_min_episodes_per_cell=30,

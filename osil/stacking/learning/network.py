@@ -60,16 +60,17 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from osil.nn.attention import SoftAttention, soft_attention
-from osil.nn.scoring import additive_logits, fast_tanh
+from osil.nn.scoring import additive_logits, fast_tanh, softmax_last
 from osil.nn.weightnorm import WNConv1d, WNLinear
 
 _NEG = -1e9  # logit of a bin a dimension does not have
 
 # The implementation of the attentions' hot path. "fused": the scoring of
-# osil.nn.scoring.additive_logits, observations grouped per demonstration row, step 0's temporal
-# read once per row (ContextNetwork); "reference": the plain torch composition these replace
-# (torch.tanh under autograd, the embedding copied per observation), the same function up to
-# float32 rounding. Only tests and benchmarks/stacking_policy.py switch to the reference
+# osil.nn.scoring.additive_logits, the short-axis softmax of osil.nn.scoring.softmax_last, two
+# layers on one input as one product (_two_linears), observations grouped per demonstration
+# row, step 0's temporal read once per row (ContextNetwork); "reference": the plain torch
+# composition these replace (torch.tanh and torch.softmax under autograd, one product per
+# layer, the embedding copied per observation), the same function up to float32 rounding. Only tests and benchmarks/stacking_policy.py switch to the reference
 # (:func:`reference_implementation`).
 _IMPL = {"fused": True}
 
@@ -518,7 +519,7 @@ def _shared_query_attention(
                              fused=_IMPL["fused"]).transpose(-1, -2)  # (..., H, N)
     if mask is not None:
         logits = logits.masked_fill(~mask.unsqueeze(-2), _NEG)
-    weights = torch.softmax(logits, dim=-1)  # (..., H, N)
+    weights = softmax_last(logits) if _IMPL["fused"] else torch.softmax(logits, -1)  # (.., H, N)
     attn.last_weights = weights.detach()
     if memory.dim() >= 3 and memory.shape[-3] == 1 and weights.dim() >= 3:
         # memory shared by the queries of axis -3 (every block reads the same blocks): one
@@ -527,6 +528,18 @@ def _shared_query_attention(
         out = weights.flatten(-3, -2) @ memory.squeeze(-3)  # (..., Q*H, M)
         return out.unflatten(-2, (Q, H)), weights  # (..., Q, H, M), (..., Q, H, N)
     return weights @ memory, weights  # (..., H, M), (..., H, N)
+
+
+def _two_linears(a: WNLinear, b: WNLinear, x: Tensor, mask: Tensor) -> tuple[Tensor, Tensor]:
+    """``a(x), b(x)`` for two layers on the same input, as one product with their weights side by
+    side (one pass over ``x`` instead of two; the same function up to float rounding); the layers'
+    own calls under the reference implementation, in data-dependent init and when either layer
+    has forward hooks (which a fused product would skip)."""
+    if (not _IMPL["fused"] or a.ddi_pending or b.ddi_pending or a.bias is None
+            or b.bias is None or any(m._forward_hooks or m._forward_pre_hooks for m in (a, b))):
+        return a(x, mask=mask), b(x, mask=mask)
+    y = F.linear(x, torch.cat([a.weight, b.weight]), torch.cat([a.bias, b.bias]))  # (.., A+B)
+    return y.split([a.out_features, b.out_features], -1)
 
 
 class TemporalConv(nn.Module):
@@ -564,8 +577,8 @@ class NeighbourhoodAttention(nn.Module):
         """h (B, T, N, D), xyz (B, T, N, 3), robot (B, T, N, 2), time_mask (B, T),
         block_mask (B, N) -> output (B, T, N, D_out), weights (B, T, N, H, N)."""
         valid = time_mask[:, :, None] & block_mask[:, None, :]  # (B, T, N)
-        q = self.query(h, mask=valid)  # (B, T, N, D) shared by the heads, or (B, T, N, H*D)
-        c = self.context(h, mask=valid)  # (B, T, N, D)
+        # (B, T, N, D) shared by the heads, or (B, T, N, H*D); (B, T, N, D)
+        q, c = _two_linears(self.query, self.context, h, valid)
         mem = torch.cat([xyz, h], dim=-1)  # (B, T, N, 3+D)
         if q.shape[-1] == self.dim:
             result, w = _shared_query_attention(
@@ -591,9 +604,13 @@ class WNLSTMCell(nn.Module):
         scale[2] = 2.0
         self.register_buffer("_gate_scale", scale.reshape(-1), persistent=False)  # (4D,)
 
-    def forward(self, x: Tensor, state: tuple[Tensor, Tensor], mask: Tensor | None = None):
+    def forward(self, x: Tensor | Sequence[Tensor], state: tuple[Tensor, Tensor],
+                mask: Tensor | None = None):
+        """``x (..., input_size)``, or its pieces along the last axis (concatenated once, with
+        ``h``); ``state`` = (h, c), each ``(..., D)``."""
         h, c = state  # (..., D), (..., D)
-        z = self.gates(torch.cat([x, h], -1), mask=mask)  # (..., 4D) gates i, f, g, o
+        pieces = [x] if isinstance(x, Tensor) else list(x)
+        z = self.gates(torch.cat([*pieces, h], -1), mask=mask)  # (..., 4D) gates i, f, g, o
         if not _IMPL["fused"]:
             i, f, g, o = z.chunk(4, -1)  # 4 x (..., D)
             c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)  # (..., D)
@@ -776,8 +793,8 @@ class ContextNetwork(nn.Module):
                 temp = self.temporal_read(w, hd).view(B, N, H * D)  # (B, N, H*D)
             # spatial attention: each block attends over the current blocks
             x = torch.cat([x, temp], -1)  # (B, N, D + H*D)
-            ctx = self.spatial_context[s](x, mask=bmask)  # (B, N, D)
-            q = self.spatial_query[s](x, mask=bmask)  # (B, N, D) shared, or (B, N, H*D)
+            # (B, N, D); (B, N, D) shared by the heads, or (B, N, H*D)
+            ctx, q = _two_linears(self.spatial_context[s], self.spatial_query[s], x, bmask)
             mem = torch.cat([block, temp], -1)  # (B, N, 3 + H*D)
             if self.separate:
                 spatial, sw = self.spatial_attn[s](
@@ -787,7 +804,7 @@ class ContextNetwork(nn.Module):
                 spatial, sw = _shared_query_attention(
                     self.spatial_attn[s], q, ctx[:, None], mem[:, None], bmask[:, None]
                 )  # (B, N, H, 3+H*D), (B, N, H, N)
-            inp = torch.cat([robot, block, spatial.flatten(-2), temp], -1)  # (B, N, 5+H(HD+3)+HD)
+            inp = [robot, block, spatial.flatten(-2), temp]  # (B, N, 5+H(HD+3)+HD) in pieces
             out, state = self.cells[s](inp, state, mask=bmask)  # (B, N, D)
             maps[f"temporal/{s}"] = w.detach().reshape(B, H, T)
             maps[f"spatial/{s}"] = sw.detach()
@@ -1014,7 +1031,7 @@ class StackingPolicyNet(nn.Module):
         index = (shift + demo_index[None, :]).reshape(-1)  # (K*B_obs,) copy-major
         out = self.forward(emb, obs.repeat(K), index)  # (K*B_obs, ...)
         if self.config.action_head == "discrete":
-            out = out.softmax(-1)  # (K*B_obs, A, max_bins)
+            out = softmax_last(out) if _IMPL["fused"] else out.softmax(-1)  # (K*B_obs, A, nb)
         return out.view(K, Bo, *out.shape[1:]).mean(0)  # (B_obs, ...)
 
     @torch.no_grad()
