@@ -2,9 +2,9 @@
 by default) continued beyond ``bc_iterations`` in steps, each checkpoint on the main
 evaluation's short training cells.
 
-    python benchmarks/stacking_bc_budget.py --scale small --to 36000 --step 3000
+    python benchmarks/stacking_bc_budget.py --scale small --to 48000 --step 3000
     python benchmarks/stacking_bc_budget.py --scale small --from 12000 --to 24000
-    python benchmarks/stacking_bc_budget.py --scale small --method final_state --to 36000
+    python benchmarks/stacking_bc_budget.py --scale small --method final_state --to 48000
 
 Starts from the BC checkpoint of the scale's run (round 0 of ``--method``'s training: ``bc``,
 which is also ``dagger``'s, ``snapshot`` or ``final_state``, as notebook 03 or
