@@ -218,18 +218,21 @@ def _loss_and_grads(net, demo, obs, index, target):
     return float(loss.detach()), grads, net.attention_maps()
 
 
-@pytest.mark.parametrize("head", ["discrete", "continuous"])
+@pytest.mark.parametrize("head,separate", [("discrete", False), ("continuous", False),
+                                           ("discrete", True)])
 @pytest.mark.parametrize("index", [[0, 0, 1, 1, 2, 2], [0, 1, 0, 2, 1, 2], DEMO_INDEX.tolist()])
-def test_fused_network_equals_the_reference_implementation(head, index, monkeypatch):
-    """The fused hot path (osil.nn.scoring, observations grouped per demonstration, step 0's
-    read once per row, the one-sigmoid LSTM gates) computes the reference implementation's
-    loss, gradients and attention maps, for grouped observations (2 per demonstration), for 2
-    per demonstration in another order, and for an arbitrary demo_index."""
+def test_fused_network_equals_the_reference_implementation(head, separate, index, monkeypatch):
+    """The fused hot path (osil.nn.scoring's scoring and short-axis softmax, two layers on one
+    input as one product, observations grouped per demonstration, step 0's read once per row,
+    the one-sigmoid LSTM gates) computes the reference implementation's loss, gradients and
+    attention maps, for grouped observations (2 per demonstration), for 2 per demonstration in
+    another order, and for an arbitrary demo_index; with one query per head too (the paired
+    products then split H*D and D outputs)."""
     from osil.nn import scoring
     from osil.stacking.learning.network import reference_implementation
 
     monkeypatch.setattr(scoring, "_FUSED_MIN_ELEMENTS", 0)  # the fused node even at this size
-    net = make_net(action_head=head).train()
+    net = make_net(action_head=head, separate_head_queries=separate).train()
     demo = make_demo(LENGTHS, NBLOCKS, seed=12)
     index = torch.tensor(index)
     obs = make_obs(index.tolist(), NBLOCKS, seed=13)
@@ -245,6 +248,31 @@ def test_fused_network_equals_the_reference_implementation(head, index, monkeypa
     assert maps.keys() == ref_maps.keys()
     for name, m in ref_maps.items():
         torch.testing.assert_close(maps[name], m, rtol=0, atol=1e-6, msg=name)
+
+
+def test_two_layers_on_one_input_are_their_own_calls_and_keep_their_hooks():
+    """``_two_linears`` gives each layer's own output and gradient (one query per head: H*D
+    and D outputs); a layer with a forward hook is called as itself, so the hook runs."""
+    from osil.nn.weightnorm import WNLinear
+    from osil.stacking.learning.network import _two_linears
+
+    with torch.random.fork_rng():
+        torch.manual_seed(3)
+        a, b = WNLinear(8, 2 * 8), WNLinear(8, 8)
+    x = torch.randn(4, 5, 8, generator=gen(3), requires_grad=True)
+    ya, yb = _two_linears(a, b, x, None)
+    want_a, want_b = a(x), b(x)
+    torch.testing.assert_close(ya, want_a, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(yb, want_b, rtol=1e-6, atol=1e-6)
+    got = torch.autograd.grad((ya.sum() + 2 * yb.sum()), (x, a.v, b.g))
+    want = torch.autograd.grad((want_a.sum() + 2 * want_b.sum()), (x, a.v, b.g))
+    for g, w in zip(got, want, strict=True):
+        torch.testing.assert_close(g, w, rtol=1e-5, atol=1e-6)
+    seen = []
+    handle = b.register_forward_hook(lambda mod, inputs, out: seen.append(out.shape))
+    _two_linears(a, b, x, None)
+    handle.remove()
+    assert seen == [(4, 5, 8)]
 
 
 def test_the_first_read_once_per_episode_gives_the_same_actions():
