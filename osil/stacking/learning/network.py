@@ -70,7 +70,8 @@ _NEG = -1e9  # logit of a bin a dimension does not have
 # layers on one input as one product (_two_linears), observations grouped per demonstration
 # row, step 0's temporal read once per row (ContextNetwork); "reference": the plain torch
 # composition these replace (torch.tanh and torch.softmax under autograd, one product per
-# layer, the embedding copied per observation), the same function up to float32 rounding. Only tests and benchmarks/stacking_policy.py switch to the reference
+# layer, the embedding copied per observation), the same function up to float32 rounding.
+# Only tests and benchmarks/stacking_policy.py switch to the reference
 # (:func:`reference_implementation`).
 _IMPL = {"fused": True}
 
