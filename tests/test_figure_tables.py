@@ -140,6 +140,10 @@ def test_figure_7_table_pools_stages_and_marks_rounds():
     vlines = sorted({line.get_xdata()[0] for line in first.lines
                      if len(set(line.get_xdata())) == 1 and line.get_linestyle() == ":"})
     assert vlines == pytest.approx([0.4, 0.8])  # thousands of iterations
+    # each round named beside its line, upright (rounds a few thousand iterations apart)
+    names = [t for t in first.texts if t.get_text().strip() in ("R1", "R2")]
+    assert sorted(t.get_position()[0] for t in names) == pytest.approx([0.4, 0.8])
+    assert all(t.get_rotation() == 90 and t.get_ha() == "right" for t in names)
     # the 95% intervals: one vertical segment per point, from ci_low to ci_high
     segs = [s for c in first.collections if isinstance(c, matplotlib.collections.LineCollection)
             for s in c.get_segments()]

@@ -140,8 +140,9 @@ def plot_stagewise_curves(table, cols: int = 3):
         ax.set_ylim(-3, 105)
         ax.grid(alpha=0.3)
     top = axes.flat[0]
-    for r, it in starts:
-        top.text(it / 1000, 103, f" R{r}", fontsize=8, color="0.3", va="top", ha="left")
+    for r, it in starts:  # upright, left of its line: rounds a few thousand iterations apart
+        top.text(it / 1000, 101, f"R{r} ", fontsize=8, color="0.3", va="top", ha="right",
+                 rotation=90)
     if len(its) <= 10:
         top.set_xticks(its, [f"{v:g}" for v in its])
     for ax in axes[:, 0]:
