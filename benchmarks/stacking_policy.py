@@ -215,7 +215,10 @@ def evaluation_rate(demos, episodes: int, workers: int, head: str = "discrete") 
 # allocator state or warmed caches), all on the same demonstrations and batches; the main
 # process asks them for one round at a time in turn, so that the machine's load moves every
 # variant alike, and prints medians over rounds.
-VARIANTS = {"before": "reference", "after": "fused"}  # name -> network implementation
+# name -> network implementation: the reference; the default with the attention's scoring in
+# whole-tensor torch ops (OSIL_SCORING=torch, what runs where the C++ kernel cannot be built);
+# the default
+VARIANTS = {"before": "reference", "torch scoring": "fused-torch", "after": "fused"}
 # An untrained policy runs every episode to its time limit; the policy's share of an episode
 # grows with the block count (the neighbourhood attention is quadratic in it).
 EVAL_LAYOUT = "ab c"  # 3 blocks, 2 stages
@@ -367,10 +370,16 @@ class _Workload:
 
 def _variant_worker(conn, impl: str, payload: dict) -> None:
     import contextlib
+    import os
 
     torch.set_flush_denormal(True)
     torch.set_num_threads(1)
+    if impl == "fused-torch":
+        os.environ["OSIL_SCORING"] = "torch"
+    from osil.nn import scoring
     from osil.stacking.learning.network import reference_implementation
+
+    scoring.implementation()  # chosen (and the kernel built or loaded) before any timing
 
     with reference_implementation() if impl == "reference" else contextlib.nullcontext():
         work = _Workload(**payload)
@@ -429,11 +438,16 @@ def compare(demos: dict, rounds: int, eval_episodes: int) -> None:
             ratio = v / base[key] if kind == "x" else base[key] / v
             cells.append(f"{v:9.2f} ({ratio:4.2f}x)")
         print(f"  {label:58s}" + "".join(f"{c:>24s}" for c in cells))
+    # the step's work as the reference counts it: the kernel's products run inside C++, where
+    # the FLOP counter does not see them, and the default's count would shrink by them
+    gflop = first["before"]["gflop"]
+    print(f"  (FLOP counted on the reference: {gflop:.2f} GFLOP; each variant's own count: "
+          + ", ".join(f"{n} {first[n]['gflop']:.2f}" for n in VARIANTS) + ")")
     for name in VARIANTS:
         f, m = first[name], med[name]
         step_s = f["samples"] / m["train"]
-        rate = f["gflop"] / step_s
-        print(f"  {name}: a small training step is {f['gflop']:.2f} GFLOP at {rate:.1f} GFLOP/s, "
+        rate = gflop / step_s
+        print(f"  {name}: a small training step is {gflop:.2f} GFLOP at {rate:.1f} GFLOP/s, "
               f"{100 * rate / f['mm_rate']:.0f}% of its matrix products' own rate "
               f"({f['mm_rate']:.1f} GFLOP/s replayed alone; 1024^3: {f['square_rate']:.1f})")
     a = med["after"]

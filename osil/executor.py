@@ -324,7 +324,10 @@ def ray_init(workers: int | None = None, address: str | None = None) -> None:
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env = {"env_vars": {"PYTHONPATH": os.pathsep.join(
         p for p in (root, os.environ.get("PYTHONPATH")) if p),
-        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}}
+        "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+        # the attention scoring's implementation this process keys its runs with (set once it
+        # chose, osil.nn.scoring.implementation): workers compute with it or refuse
+        **{k: os.environ[k] for k in ("OSIL_SCORING", "OSIL_BUILD_DIR") if os.environ.get(k)}}}
     kwargs: dict[str, Any] = {"runtime_env": env, "log_to_driver": False,
                               "include_dashboard": False}
     if address:

@@ -46,7 +46,8 @@ _STACKING_LEARNING = (
         "network", "policy", "dagger", "lockstep", "evaluation", "runs", "training", "sharding",
         "experiment")),
     "osil.stacking.data.splits", "osil.stacking.methods",
-    "osil.nn.attention", "osil.nn.scoring", "osil.nn.weightnorm", "osil.nn", "osil.data.sampler",
+    "osil.nn.attention", "osil.nn.scoring", "osil.nn.scoring_kernel", "osil.nn.weightnorm",
+    "osil.nn", "osil.data.sampler",
     "osil.train",
 )
 _PARTICLE = (

@@ -15,6 +15,13 @@ def _isolated_dirs(tmp_path, monkeypatch):
 
 
 @pytest.fixture(autouse=True, scope="session")
+def _shared_build_dir(tmp_path_factory):
+    """The attention's C++ scoring kernel is built once per test session (~40 s) into a folder
+    every test and its subprocesses share, not into each test's own cache."""
+    os.environ.setdefault("OSIL_BUILD_DIR", str(tmp_path_factory.mktemp("build")))
+
+
+@pytest.fixture(autouse=True, scope="session")
 def _one_torch_thread():
     """Tiny tensors on a shared CPU: one intra-op thread is fastest (restored afterwards)."""
     import torch

@@ -374,6 +374,19 @@ def test_a_local_ray_that_does_not_start_says_what_to_do(monkeypatch):
         E.ray_init(workers=2)
 
 
+def test_ray_workers_get_the_scoring_implementation_the_caller_keys_with(monkeypatch):
+    """A Ray worker on another node must compute with the attention scoring the run key names
+    (or refuse): the caller's choice travels in the workers' environment."""
+    ray = pytest.importorskip("ray")
+    seen = {}
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", lambda **kw: seen.update(kw))
+    monkeypatch.delenv(E.ENV_ADDRESS, raising=False)
+    monkeypatch.setenv("OSIL_SCORING", "torch")
+    E.ray_init(workers=1)
+    assert seen["runtime_env"]["env_vars"]["OSIL_SCORING"] == "torch"
+
+
 def test_a_failing_job_raises_its_error_under_ray(ray_local):
     with pytest.raises(Exception, match="job 3 asked to fail"):
         E.run_jobs(_pid_and_square, [{"x": 2}, {"x": 3, "fail": True}], 2, progress=False,

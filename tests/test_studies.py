@@ -612,6 +612,16 @@ def test_shipped_policies_load_only_for_the_run_that_trained_them(monkeypatch, t
     other = dataclasses.replace(cfg, bc_iterations=cfg.bc_iterations + 1)
     assert shipped.load_policy(other, "dagger", scale="ci", verbose=False) is None
     assert "bc_iterations" in shipped.why_not_shipped(other, "ci")
+    from osil.nn import scoring  # trained with one scoring implementation, refused by the other
+
+    theirs = scoring.implementation()
+    ours = "torch" if theirs == "kernel" else "kernel"
+    monkeypatch.setitem(scoring._CHOSEN, "impl", ours)
+    assert shipped.load_policy(cfg, "dagger", scale="ci", verbose=False) is None
+    assert (f"differs in scoring (a config field, the data or the learning code changed since "
+            f"they were shipped); the attention scoring here is {ours!r}, theirs {theirs!r}"
+            in shipped.why_not_shipped(cfg, "ci"))
+    monkeypatch.setitem(scoring._CHOSEN, "impl", theirs)
     assert shipped.main_evaluations(other, held, scale="ci") is None
     raw = bytearray((folder / "dagger.pt").read_bytes())
     raw[-10] ^= 0xFF

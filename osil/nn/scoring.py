@@ -23,6 +23,13 @@ is within ~2e-7 of ``tanh(x)`` (torch's ``tanh`` within 3e-8), so logits and gra
 (``torch.tanh`` and autograd), kept as the reference the tests and
 ``benchmarks/stacking_policy.py`` compare against.
 
+On CPU float32 tensors :func:`additive_logits` runs a C++ kernel instead
+(:mod:`osil.nn.scoring_kernel`: one pass over the rows, the broadcast shape never stored; a
+training step of the ``small`` network ~1.3x faster). :func:`implementation` says which of the
+two runs: ``"kernel"``, or ``"torch"`` (the whole-tensor ops above) where ``$OSIL_SCORING=torch``
+asks for them or the kernel cannot be built (no C++ compiler; a warning says why). The two
+round differently (~1e-7), so a run's key holds the implementation it trained with.
+
 :func:`softmax_last` is the softmax that follows the scoring when it runs over a few elements (a
 layout's blocks, a dimension's bins), where torch's CPU kernel is slow.
 """
@@ -30,10 +37,14 @@ layout's blocks, a dimension's bins), where torch's CPU kernel is slow.
 from __future__ import annotations
 
 import math
+import os
 import threading
+import warnings
 
 import torch
 from torch import Tensor
+
+from osil.nn import scoring_kernel
 
 # Below this many elements of the broadcast shape the plain composition is faster: its three ops
 # cost less per call than the fused node's dozen (~0.3 ms more per call at a few hundred elements)
@@ -166,18 +177,105 @@ def fast_tanh(x: Tensor) -> Tensor:
     return torch.sigmoid(x * 2.0) * 2.0 - 1.0
 
 
+IMPLEMENTATIONS = ("kernel", "torch")
+_CHOSEN: dict[str, str] = {}
+
+
+def implementation() -> str:
+    """The scoring's implementation on CPU float32 tensors in this process: ``"kernel"`` (the
+    C++ loop of :mod:`osil.nn.scoring_kernel`) or ``"torch"`` (whole-tensor torch ops). Chosen
+    once per process from ``$OSIL_SCORING``: unset, the kernel where it can be built here, else
+    the torch ops with a warning saying why; ``kernel``, the kernel or an error; ``torch``, the
+    torch ops. Part of the stacking run key. The choice is written back to ``$OSIL_SCORING``,
+    so that worker processes compute with the same implementation as the key says, or refuse."""
+    impl = _CHOSEN.get("impl")
+    if impl is None:
+        want = os.environ.get("OSIL_SCORING", "").strip()
+        if want and want not in IMPLEMENTATIONS:
+            raise ValueError(f"OSIL_SCORING={want!r}: choose one of {IMPLEMENTATIONS}, or unset "
+                             "it for the kernel where it can be built")
+        impl = "torch" if want == "torch" else "kernel"
+        if impl == "kernel":
+            try:
+                scoring_kernel.load()
+            except scoring_kernel.KernelUnavailable as e:
+                if want == "kernel":
+                    raise scoring_kernel.KernelUnavailable(
+                        f"OSIL_SCORING=kernel, but the attention's C++ scoring kernel is "
+                        f"unavailable: {e}") from None
+                impl = "torch"
+                warnings.warn(
+                    f"osil: the attention's C++ scoring kernel is unavailable ({e}); using torch "
+                    "ops instead: slower training and acting, and results keyed apart from the "
+                    "kernel's (cached and shipped policies trained with it are not reused). Set "
+                    "OSIL_SCORING=torch to choose this without the warning.", stacklevel=2)
+        _CHOSEN["impl"] = os.environ["OSIL_SCORING"] = impl
+    return impl
+
+
+def _stride_1(x: Tensor) -> Tensor:
+    """``x``, or a copy whose last stride is 1 (what the kernel reads)."""
+    return x if x.stride(-1) == 1 else x.clone(memory_format=torch.contiguous_format)
+
+
+class _KernelLogits(torch.autograd.Function):
+    """``tanh(q + c) @ v.T`` by the C++ kernel; ``q`` and ``c`` are read through their expanded
+    views (no copies), the gradients accumulated into buffers of their own shapes."""
+
+    @staticmethod
+    def forward(ctx, q: Tensor, c: Tensor, v: Tensor) -> Tensor:
+        shape = torch.broadcast_shapes(q.shape, c.shape)  # (..., D)
+        q, c, v = _stride_1(q), _stride_1(c), v.contiguous()
+        ctx.save_for_backward(q, c, v)
+        ctx.shape = shape
+        out = scoring_kernel.load().forward(q.expand(shape), c.expand(shape), v)  # (R, H)
+        return out.view(*shape[:-1], v.shape[0])  # (..., H)
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        q, c, v = ctx.saved_tensors
+        shape = ctx.shape
+        gq, gc = torch.zeros_like(q, memory_format=torch.contiguous_format), torch.zeros_like(
+            c, memory_format=torch.contiguous_format)
+        gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v,
+                                            _stride_1(grad), gq.expand(shape), gc.expand(shape))
+        return (gq if ctx.needs_input_grad[0] else None,
+                gc if ctx.needs_input_grad[1] else None,
+                gv if ctx.needs_input_grad[2] else None)
+
+
+def _kernel_applies(q: Tensor, c: Tensor, v: Tensor) -> bool:
+    return (q.device.type == "cpu" and q.dtype == torch.float32 and c.dtype == torch.float32
+            and v.dtype == torch.float32 and c.device.type == "cpu" and v.dim() == 2
+            and q.dim() >= 1 and c.dim() >= 1 and q.shape[-1] == c.shape[-1] == v.shape[1]
+            and v.shape[0] <= 8 and v.shape[1] <= 256 and implementation() == "kernel")
+
+
 def additive_logits(q: Tensor, c: Tensor, v: Tensor, fused: bool = True) -> Tensor:
     """Attention logits ``tanh(q + c) @ v.T``: ``q`` and ``c`` broadcastable to ``(..., D)``,
     ``v (H, D)`` one scoring vector per head -> ``(..., H)``.
 
-    ``fused=False``: the reference, ``torch.tanh(q + c) @ v.t()`` under plain autograd (also
-    what runs below ``_FUSED_MIN_ELEMENTS``, where per-op overhead dominates).
+    On CPU float32 tensors the C++ kernel (see :func:`implementation`); elsewhere (a GPU,
+    float64, ``$OSIL_SCORING=torch``) the whole-tensor form. ``fused=False``: the reference,
+    ``torch.tanh(q + c) @ v.t()`` under plain autograd (also what the whole-tensor form runs
+    below ``_FUSED_MIN_ELEMENTS``, where per-op overhead dominates).
     """
-    if not fused or _broadcast_numel(q, c) < _FUSED_MIN_ELEMENTS:
+    if not fused:
         return torch.tanh(q + c) @ v.t()  # (..., H)
-    if torch.is_grad_enabled() and (q.requires_grad or c.requires_grad or v.requires_grad):
+    grad = torch.is_grad_enabled() and (q.requires_grad or c.requires_grad or v.requires_grad)
+    if _kernel_applies(q, c, v):
+        if grad:
+            return _KernelLogits.apply(q, c, v)
+        shape = torch.broadcast_shapes(q.shape, c.shape)  # (..., D)
+        out = scoring_kernel.load().forward(_stride_1(q).expand(shape),
+                                            _stride_1(c).expand(shape), v.contiguous())
+        return out.view(*shape[:-1], v.shape[0])  # (..., H)
+    if _broadcast_numel(q, c) < _FUSED_MIN_ELEMENTS:
+        return torch.tanh(q + c) @ v.t()  # (..., H)
+    if grad:
         return _AdditiveLogits.apply(q, c, v)
     return _logits(_sigmoid_of_sum(q, c, scratch=True), v)  # nothing to differentiate
 
 
-__all__ = ["additive_logits", "fast_tanh", "softmax_last"]
+__all__ = ["IMPLEMENTATIONS", "additive_logits", "fast_tanh", "implementation",
+           "softmax_last"]

@@ -66,13 +66,13 @@ from osil.nn.weightnorm import WNConv1d, WNLinear
 _NEG = -1e9  # logit of a bin a dimension does not have
 
 # The implementation of the attentions' hot path. "fused": the scoring of
-# osil.nn.scoring.additive_logits, the short-axis softmax of osil.nn.scoring.softmax_last, two
-# layers on one input as one product (_two_linears), observations grouped per demonstration
-# row, step 0's temporal read once per row (ContextNetwork); "reference": the plain torch
-# composition these replace (torch.tanh and torch.softmax under autograd, one product per
-# layer, the embedding copied per observation), the same function up to float32 rounding.
-# Only tests and benchmarks/stacking_policy.py switch to the reference
-# (:func:`reference_implementation`).
+# osil.nn.scoring.additive_logits (a C++ kernel on the CPU), the short-axis softmax of
+# osil.nn.scoring.softmax_last, two layers on one input as one product (_two_linears),
+# observations grouped per demonstration row, step 0's temporal read once per row
+# (ContextNetwork); "reference": the plain torch composition these replace (torch.tanh and
+# torch.softmax under autograd, one product per layer, the embedding copied per observation),
+# the same function up to float32 rounding. Only tests and benchmarks/stacking_policy.py switch
+# to the reference (:func:`reference_implementation`).
 _IMPL = {"fused": True}
 
 

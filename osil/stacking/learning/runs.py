@@ -32,6 +32,7 @@ from pathlib import Path
 from osil import distributed
 from osil.config import config_dict, config_hash, load_config
 from osil.io import cache_dir
+from osil.nn import scoring
 from osil.provenance import code_version, fingerprint, state_digest
 from osil.stacking.config import StackingConfig, StackingDataConfig
 from osil.stacking.data import dataset, splits
@@ -83,8 +84,10 @@ def run_key(cfg: StackingConfig, data_config: StackingDataConfig | None = None) 
     """What determines a run's checkpoints, rollouts and evaluations (``osil.provenance``): the
     training fields, the data's key (its config and code) and the learning code's version."""
     data_config = data_config or load_config("stacking_data", cfg.data_scale)
-    # the device: CUDA kernels round differently from CPU ones
+    # the device: CUDA kernels round differently from CPU ones; the attention scoring's
+    # implementation on the CPU (the C++ kernel or its torch-ops fallback) likewise
     key = {"train": _keyed_fields(cfg), "device": training_device(),
+           "scoring": scoring.implementation(),
            "data": dataset.data_key(data_config),
            "code": code_version("stacking_policy")}
     world = distributed.world_size()

@@ -120,9 +120,14 @@ def why_not_shipped(cfg: StackingConfig | Run, scale: str) -> str | None:
     want = json.loads(json.dumps(run.key))
     diff = key_differences(c["run_key"], want)
     if diff:
-        return (f"the policies shipped for {scale!r} were trained by another run: it differs "
-                f"in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''} (a config field, "
-                "the data or the learning code changed since they were shipped)")
+        why = (f"the policies shipped for {scale!r} were trained by another run: it differs "
+               f"in {', '.join(diff[:8])}{' ...' if len(diff) > 8 else ''} (a config field, "
+               "the data or the learning code changed since they were shipped)")
+        if "scoring" in diff:
+            why += (f"; the attention scoring here is {want['scoring']!r}, theirs "
+                    f"{c['run_key'].get('scoring', 'torch')!r} (docs/install.md, the attention "
+                    "kernel)")
+        return why
     return None
 
 
