@@ -176,6 +176,52 @@ def test_both_implementations_lie_within_float32s_distance_from_float64(monkeypa
         assert max(errs[:3]) < 4e-7 and errs[3] < 2e-5, (impl, errs)
 
 
+def _masked_softmax_reference(q, c, v, mask):
+    logits = additive_logits(q, c, v, fused=False).transpose(-1, -2)  # (..., H, N)
+    if mask is not None:
+        logits = logits.masked_fill(~mask.unsqueeze(-2), -1e9)
+    return torch.softmax(logits, -1)
+
+
+# the neighbourhood attention (every block against the blocks of its step, a block mask per
+# row), the spatial attention's shape without a query axis, a long axis (kernel past 64: the
+# composition), compiled (D = 32, H = 2) and run-time sizes
+@pytest.mark.parametrize("qs,cs,ms,H", [
+    ((3, 5, 4, 1, 32), (3, 5, 1, 4, 32), (3, 1, 1, 4), 2),
+    ((3, 4, 1, 24), (3, 1, 6, 24), (3, 1, 6), 3),
+    ((2, 3, 1, 16), (2, 1, 70, 16), (2, 1, 70), 2),
+])
+def test_the_attention_weights_equal_the_masked_softmax_of_the_logits(qs, cs, ms, H, impl):
+    """Values and gradients of ``attention_weights`` against the reference composition (fill
+    the masked logits, softmax), with a row whose every element is masked (uniform weights, as
+    torch's softmax gives) and without a mask."""
+    q, c, v = _inputs(qs, cs, seed=len(qs) * 10 + H, H=H)
+    g = torch.Generator().manual_seed(5)
+    mask = torch.rand(ms, generator=g) > 0.3
+    mask.view(ms[0], -1)[0] = False  # one row masked everywhere
+    for m in (mask, None):
+        got = scoring.attention_weights(q, c, v, m)
+        if impl == "kernel" and cs[-2] <= 64:
+            assert _grad_type(got) == "_KernelAttentionWeightsBackward"
+        want = _masked_softmax_reference(q, c, v, m)
+        assert got.shape == want.shape
+        torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+        up = torch.randn(got.shape, generator=g)
+        for a, b in zip(torch.autograd.grad(got, (q, c, v), up),
+                        torch.autograd.grad(want, (q, c, v), up), strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+        with torch.no_grad():
+            torch.testing.assert_close(scoring.attention_weights(q, c, v, m), want.detach(),
+                                       rtol=0, atol=1e-6)
+    if mask is not None:  # masked elements weigh exactly 0; the all-masked row 1/N
+        w = scoring.attention_weights(q, c, v, mask).detach()
+        n = w.shape[-1]
+        masked = ~mask.unsqueeze(-2).expand(w.shape)
+        real_rows = mask.any(-1, keepdim=True).unsqueeze(-2).expand(w.shape)
+        assert float(w[masked & real_rows].abs().max()) == 0.0
+        torch.testing.assert_close(w[~real_rows], torch.full_like(w[~real_rows], 1 / n))
+
+
 def test_the_implementation_follows_osil_scoring_and_falls_back_with_a_warning(monkeypatch):
     """Unset: the kernel where it builds, else the torch ops with a warning; ``kernel``: the
     kernel or an error; ``torch``; anything else refused. The choice is written back to the

@@ -237,11 +237,80 @@ class _KernelLogits(torch.autograd.Function):
         shape = ctx.shape
         gq, gc = torch.zeros_like(q, memory_format=torch.contiguous_format), torch.zeros_like(
             c, memory_format=torch.contiguous_format)
-        gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v,
-                                            _stride_1(grad), gq.expand(shape), gc.expand(shape))
+        gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v, grad,
+                                            gq.expand(shape), gc.expand(shape))
         return (gq if ctx.needs_input_grad[0] else None,
                 gc if ctx.needs_input_grad[1] else None,
                 gv if ctx.needs_input_grad[2] else None)
+
+
+class _KernelAttentionWeights(torch.autograd.Function):
+    """The masked softmax over ``N`` of ``tanh(q + c) @ v.T`` by the C++ kernel (see
+    :func:`attention_weights`): the logits never leave it; backward, the softmax's gradient
+    (three small ops over the weights) feeds the scoring's."""
+
+    @staticmethod
+    def forward(ctx, q: Tensor, c: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+        shape = torch.broadcast_shapes(q.shape, c.shape)  # (..., N, D)
+        q, c, v = _stride_1(q), _stride_1(c), v.contiguous()
+        w = scoring_kernel.load().softmax_forward(q.expand(shape), c.expand(shape), v,
+                                                  mask.expand(shape[:-1]))  # (R, H, N)
+        w = w.view(*shape[:-2], v.shape[0], shape[-2])  # (..., H, N)
+        ctx.save_for_backward(q, c, v, w, mask)
+        ctx.shape = shape
+        return w
+
+    @staticmethod
+    def backward(ctx, grad: Tensor):
+        q, c, v, w, mask = ctx.saved_tensors
+        shape = ctx.shape
+        gw = grad * w  # (..., H, N), then w (g - <g, w>) as the short-axis softmax's backward
+        dl = gw.sub_(w * gw.sum(-1, keepdim=True))  # d/d logits
+        # a masked logit gets no gradient (w = 0 already, except in a row with none real)
+        dl.masked_fill_(~mask.expand(shape[:-1]).unsqueeze(-2), 0.0)
+        gq, gc = torch.zeros_like(q, memory_format=torch.contiguous_format), torch.zeros_like(
+            c, memory_format=torch.contiguous_format)
+        gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v,
+                                            dl.transpose(-1, -2), gq.expand(shape),
+                                            gc.expand(shape))
+        return (gq if ctx.needs_input_grad[0] else None,
+                gc if ctx.needs_input_grad[1] else None,
+                gv if ctx.needs_input_grad[2] else None, None)
+
+
+# A masked element's logit in the composition: its exp underflows to exactly 0
+_MASKED_LOGIT = -1e9
+# The kernel's softmax keeps a row's logits on its stack: axes up to this long
+_KERNEL_SOFTMAX_MAX = 64
+
+
+def attention_weights(q: Tensor, c: Tensor, v: Tensor, mask: Tensor | None,
+                      fused: bool = True) -> Tensor:
+    """The soft attention's weights ``softmax_N(tanh(q + c) @ v.T)``: ``q`` and ``c``
+    broadcastable to ``(..., N, D)``, ``v (H, D)``, ``mask`` (bool, True = real) broadcastable to
+    ``(..., N)`` or None -> ``(..., H, N)``; a masked element weighs 0, a row with none real
+    1/N each.
+
+    On CPU float32 tensors the C++ kernel computes the logits and the softmax in one pass (the
+    logits are never stored); elsewhere, and with ``fused=False`` (the reference: plain torch
+    ops), :func:`additive_logits`, a fill of the masked logits and a softmax.
+    """
+    shape_n = max(q.shape[-2] if q.dim() >= 2 else 1, c.shape[-2] if c.dim() >= 2 else 1)
+    if fused and shape_n <= _KERNEL_SOFTMAX_MAX and _kernel_applies(q, c, v):
+        if mask is None:
+            mask = torch.ones(1, dtype=torch.bool, device=q.device)
+        mask = mask if mask.dtype == torch.bool else mask.bool()
+        if torch.is_grad_enabled() and (q.requires_grad or c.requires_grad or v.requires_grad):
+            return _KernelAttentionWeights.apply(q, c, v, mask)
+        shape = torch.broadcast_shapes(q.shape, c.shape)  # (..., N, D)
+        w = scoring_kernel.load().softmax_forward(
+            _stride_1(q).expand(shape), _stride_1(c).expand(shape), v.contiguous(),
+            mask.expand(shape[:-1]))  # (R, H, N)
+        return w.view(*shape[:-2], v.shape[0], shape[-2])  # (..., H, N)
+    logits = additive_logits(q, c, v, fused=fused).transpose(-1, -2)  # (..., H, N)
+    if mask is not None:
+        logits = logits.masked_fill(~mask.unsqueeze(-2), _MASKED_LOGIT)
+    return softmax_last(logits) if fused else torch.softmax(logits, -1)  # (..., H, N)
 
 
 def _kernel_applies(q: Tensor, c: Tensor, v: Tensor) -> bool:
@@ -277,5 +346,5 @@ def additive_logits(q: Tensor, c: Tensor, v: Tensor, fused: bool = True) -> Tens
     return _logits(_sigmoid_of_sum(q, c, scratch=True), v)  # nothing to differentiate
 
 
-__all__ = ["IMPLEMENTATIONS", "additive_logits", "fast_tanh", "implementation",
-           "softmax_last"]
+__all__ = ["IMPLEMENTATIONS", "additive_logits", "attention_weights", "fast_tanh",
+           "implementation", "softmax_last"]

@@ -5,7 +5,9 @@ logits and, backward, the gradients of ``q``, ``c`` and ``v`` in one pass over t
 broadcast shape ``(..., D)`` without ever storing that shape (whole-tensor torch ops make ~10
 passes over it, each into fresh memory): the forward writes only the ``(..., H)`` logits, the
 backward recomputes ``tanh`` per row and accumulates the gradients in place, in registers along
-the axis a gradient is broadcast over. ``tanh`` is Eigen's float rational approximation (within
+the axis a gradient is broadcast over. For an attention's weights it also applies the mask and
+the softmax over the logits' last axis before writing (:func:`osil.nn.scoring.attention_weights`),
+so the logits are never stored either. ``tanh`` is Eigen's float rational approximation (within
 ~3e-7 of the true value over the real line, no ``exp``), so values and gradients lie within the
 torch composition's own distance from float64 (``tests/test_scoring.py``).
 
@@ -39,11 +41,14 @@ FLAGS = ("-O3", "-ffast-math", "-march=native", "-fopenmp-simd")
 SOURCE = r"""
 #include <torch/extension.h>
 #include <algorithm>
+#include <cmath>
+#include <limits>
 #include <vector>
 
 namespace {
 constexpr int64_t MAX_D = 256;
 constexpr int64_t MAX_H = 8;
+constexpr int64_t MAX_N = 64;  // the softmax's axis
 
 // Eigen's float tanh: a 13/6 rational minimax on the clamped range (within ~3e-7 absolute)
 inline float rtanh(float x) {
@@ -124,10 +129,10 @@ void forward_rows(const Walk& w, const float* qp, const float* cp, const float* 
   }
 }
 
-// operands: 0 q, 1 c (read), 2 gq, 3 gc (written), 4 grad (H-vectors, last stride 1)
+// operands: 0 q, 1 c (read), 2 gq, 3 gc (written), 4 grad (H-vectors, head stride hs)
 template <int64_t D_, int64_t H_>
 void backward_rows(const Walk& w, const float* qp, const float* cp, const float* vp,
-                   const float* gp, float* gqp, float* gcp, float* gvp, int64_t D_rt,
+                   const float* gp, int64_t hs, float* gqp, float* gcp, float* gvp, int64_t D_rt,
                    int64_t H_rt) {
   const int64_t D = D_ ? D_ : D_rt, H = H_ ? H_ : H_rt;
   std::vector<int64_t> idx(w.sizes.size(), 0), off(5, 0);
@@ -145,7 +150,7 @@ void backward_rows(const Walk& w, const float* qp, const float* cp, const float*
 #pragma omp simd
       for (int64_t d = 0; d < D; ++d) { t[d] = rtanh(a[d] + c[d]); gy[d] = 0.f; }
       for (int64_t h = 0; h < H; ++h) {
-        const float gh = g[h], *vh = vp + h * D;
+        const float gh = g[h * hs], *vh = vp + h * D;
         float* gvh = gv + h * D;
 #pragma omp simd
         for (int64_t d = 0; d < D; ++d) { gy[d] += gh * vh[d]; gvh[d] += gh * t[d]; }
@@ -184,6 +189,54 @@ void backward_rows(const Walk& w, const float* qp, const float* cp, const float*
   for (int64_t k = 0; k < H * D; ++k) gvp[k] = gv[k];
 }
 
+// the weights of a masked softmax over the inner axis (n <= MAX_N) of the logits, written as
+// (outer, H, n): a masked element weighs 0, a row with no real element weighs 1/n everywhere
+// (as the torch composition's softmax of logits all set to -1e9 gives)
+template <int64_t D_, int64_t H_>
+void softmax_rows(const Walk& w, const float* qp, const float* cp, const float* vp,
+                  const bool* mp, float* op, int64_t D_rt, int64_t H_rt) {
+  const int64_t D = D_ ? D_ : D_rt, H = H_ ? H_ : H_rt, n = w.n;
+  std::vector<int64_t> idx(w.sizes.size(), 0), off(3, 0);
+  float l[(H_ ? H_ : MAX_H) * MAX_N];
+  bool real[MAX_N];
+  for (int64_t o = 0; o < w.outer; ++o) {
+    bool any = false;
+    for (int64_t j = 0; j < n; ++j) {
+      const float *a = qp + off[0] + j * w.inner[0], *c = cp + off[1] + j * w.inner[1];
+      real[j] = mp[off[2] + j * w.inner[2]];
+      any = any || real[j];
+      float t[D_ ? D_ : MAX_D];
+#pragma omp simd
+      for (int64_t d = 0; d < D; ++d) t[d] = rtanh(a[d] + c[d]);
+      for (int64_t h = 0; h < H; ++h) {
+        const float* vh = vp + h * D;
+        float s = 0.f;
+#pragma omp simd reduction(+ : s)
+        for (int64_t d = 0; d < D; ++d) s += vh[d] * t[d];
+        l[h * MAX_N + j] = s;
+      }
+    }
+    for (int64_t h = 0; h < H; ++h) {
+      float* out = op + (o * H + h) * n;
+      if (!any) {
+        for (int64_t j = 0; j < n; ++j) out[j] = 1.0f / (float)n;
+        continue;
+      }
+      const float* lh = l + h * MAX_N;
+      float m = -std::numeric_limits<float>::infinity();
+      for (int64_t j = 0; j < n; ++j)
+        if (real[j]) m = std::max(m, lh[j]);
+      float sum = 0.f;
+      for (int64_t j = 0; j < n; ++j) {
+        out[j] = real[j] ? std::exp(lh[j] - m) : 0.f;
+        sum += out[j];
+      }
+      for (int64_t j = 0; j < n; ++j) out[j] /= sum;
+    }
+    advance(w, idx, off);
+  }
+}
+
 void check(const torch::Tensor& qe, const torch::Tensor& ce, const torch::Tensor& v) {
   for (const auto* t : {&qe, &ce, &v}) {
     TORCH_CHECK(t->device().is_cpu() && t->scalar_type() == torch::kFloat,
@@ -214,19 +267,35 @@ torch::Tensor forward(torch::Tensor qe, torch::Tensor ce, torch::Tensor v) {
   return out;
 }
 
+// qe, ce as forward; me: the mask (true = real) expanded to qe's leading dims (..., n) ->
+// weights (outer, H, n) of the masked softmax over the last leading axis
+torch::Tensor softmax_forward(torch::Tensor qe, torch::Tensor ce, torch::Tensor v,
+                              torch::Tensor me) {
+  check(qe, ce, v);
+  const int64_t D = qe.size(-1), H = v.size(0);
+  TORCH_CHECK(qe.dim() >= 2 && me.dim() == qe.dim() - 1 && me.scalar_type() == torch::kBool,
+              "the mask is bool, shaped as the leading dims");
+  TORCH_CHECK(qe.size(-2) <= MAX_N, "the softmax's axis is at most 64 long");
+  Walk w = walk_of({qe, ce, me});
+  auto out = torch::empty({w.outer, H, w.n}, qe.options());
+  DISPATCH(softmax_rows, w, qe.data_ptr<float>(), ce.data_ptr<float>(), v.data_ptr<float>(),
+           me.data_ptr<bool>(), out.data_ptr<float>())
+  return out;
+}
+
 // gqe, gce: zeroed contiguous buffers of q's and c's shapes, expanded like qe and ce; grad
-// (..., H) of the logits, last stride 1. Accumulates into gqe and gce; returns the gradient of v.
+// (..., H) of the logits (any strides). Accumulates into gqe and gce; returns the gradient of v.
 torch::Tensor backward(torch::Tensor qe, torch::Tensor ce, torch::Tensor v, torch::Tensor grad,
                        torch::Tensor gqe, torch::Tensor gce) {
   check(qe, ce, v);
   const int64_t D = qe.size(-1), H = v.size(0);
-  TORCH_CHECK(grad.scalar_type() == torch::kFloat && grad.stride(-1) == 1 &&
-                  grad.size(-1) == H && grad.dim() == qe.dim(),
-              "grad is (..., H), float32, last stride 1");
+  TORCH_CHECK(grad.scalar_type() == torch::kFloat && grad.size(-1) == H &&
+                  grad.dim() == qe.dim(),
+              "grad is (..., H), float32");
   auto gv = torch::empty({H, D}, qe.options());
   Walk w = walk_of({qe, ce, gqe, gce, grad});
   DISPATCH(backward_rows, w, qe.data_ptr<float>(), ce.data_ptr<float>(), v.data_ptr<float>(),
-           grad.data_ptr<float>(), gqe.data_ptr<float>(), gce.data_ptr<float>(),
+           grad.data_ptr<float>(), grad.stride(-1), gqe.data_ptr<float>(), gce.data_ptr<float>(),
            gv.data_ptr<float>())
   return gv;
 }
@@ -234,6 +303,7 @@ torch::Tensor backward(torch::Tensor qe, torch::Tensor ce, torch::Tensor v, torc
 PYBIND11_MODULE(TORCH_EXTENSION_NAME, m) {
   m.def("forward", &forward);
   m.def("backward", &backward);
+  m.def("softmax_forward", &softmax_forward);
 }
 """
 

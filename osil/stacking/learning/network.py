@@ -60,7 +60,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from osil.nn.attention import SoftAttention, soft_attention
-from osil.nn.scoring import additive_logits, fast_tanh, softmax_last
+from osil.nn.scoring import additive_logits, attention_weights, fast_tanh, softmax_last
 from osil.nn.weightnorm import WNConv1d, WNLinear
 
 _NEG = -1e9  # logit of a bin a dimension does not have
@@ -516,11 +516,8 @@ def _shared_query_attention(
     q ``(..., D)``, context ``(..., N, D)``, memory ``(..., N, M)``, mask ``(..., N)`` (all
     broadcastable) -> output ``(..., H, M)``, weights ``(..., H, N)``.
     """
-    logits = additive_logits(q.unsqueeze(-2), context, attn.v,
-                             fused=_IMPL["fused"]).transpose(-1, -2)  # (..., H, N)
-    if mask is not None:
-        logits = logits.masked_fill(~mask.unsqueeze(-2), _NEG)
-    weights = softmax_last(logits) if _IMPL["fused"] else torch.softmax(logits, -1)  # (.., H, N)
+    weights = attention_weights(q.unsqueeze(-2), context, attn.v, mask,
+                                fused=_IMPL["fused"])  # (..., H, N)
     attn.last_weights = weights.detach()
     if memory.dim() >= 3 and memory.shape[-3] == 1 and weights.dim() >= 3:
         # memory shared by the queries of axis -3 (every block reads the same blocks): one
