@@ -16,9 +16,11 @@ between the two in one process. Prints, measured in this run:
 * ms per call, forward + backward and forward alone, at three shapes of the ``small`` network
   (interleaved calls, medians);
 * a ``small`` training step (mixed-length batches of scripted demonstrations through the real
-  sampler, as ``stacking_policy.py`` makes them; 1 thread) with each, steps interleaved,
-  medians, and the policy ms per environment step of the 10-copy ensemble at 16 environments,
-  calls interleaved.
+  sampler, as ``stacking_policy.py`` makes them; 1 thread) with each and with the network's
+  reference implementation, steps interleaved in this one process, medians (a finer
+  interleaving than ``stacking_policy.py``'s process per variant, so the machine's swings move
+  every variant alike), and the policy ms per environment step of the 10-copy ensemble at 16
+  environments, calls interleaved.
 
 On a shared CPU the numbers move with the other jobs' load: compare ratios within one run.
 """
@@ -123,6 +125,21 @@ def per_call(rounds: int) -> None:
               f"{bk:.2f} / {fk:.2f}: {bt / bk:.2f}x / {ft / fk:.2f}x")
 
 
+# the network's three implementations, steps interleaved in one process: the reference (plain
+# torch composition), the default with the scoring in torch ops, the default (kernel)
+_NETWORK = ("reference", "torch", "kernel")
+
+
+def _network(name: str):
+    """A context running the network as ``name``."""
+    import contextlib
+
+    from osil.stacking.learning.network import reference_implementation
+
+    _use("torch" if name == "reference" else name)
+    return reference_implementation() if name == "reference" else contextlib.nullcontext()
+
+
 def in_the_network(demos: dict, rounds: int) -> None:
     from stacking_policy import _Workload
 
@@ -130,22 +147,24 @@ def in_the_network(demos: dict, rounds: int) -> None:
 
     torch.set_num_threads(1)
     w = _Workload(demos, {}, 0)
-    steps = {k: [] for k in _IMPLS}
-    for k in _IMPLS:  # warm-up
-        _use(k)
-        w.step("small", w.batches[0])
+    steps = {k: [] for k in _NETWORK}
+    for k in _NETWORK:  # warm-up
+        with _network(k):
+            w.step("small", w.batches[0])
     for r in range(rounds):
         for batch in w.batches:
-            for k in (_IMPLS if r % 2 == 0 else _IMPLS[::-1]):
-                _use(k)
-                tic = time.perf_counter()
-                w.step("small", batch)
-                steps[k].append(time.perf_counter() - tic)
-    t, k = _median_ms([steps[i] for i in _IMPLS])
-    print(f"small training step, mixed lengths, 1 thread: torch ops {t:.1f} ms "
-          f"({w.samples / t * 1e3:.0f} samples/s), kernel {k:.1f} ms "
-          f"({w.samples / k * 1e3:.0f} samples/s): {t / k:.2f}x ({len(steps['kernel'])} steps "
-          "each)")
+            for k in (_NETWORK if r % 2 == 0 else _NETWORK[::-1]):
+                with _network(k):
+                    tic = time.perf_counter()
+                    w.step("small", batch)
+                    steps[k].append(time.perf_counter() - tic)
+    ms = dict(zip(_NETWORK, _median_ms([steps[k] for k in _NETWORK]), strict=True))
+    print(f"small training step, mixed lengths, 1 thread, steps interleaved "
+          f"({len(steps['kernel'])} each), median ms (samples/s, x the reference):")
+    for k in _NETWORK:
+        print(f"  {k:9s} {ms[k]:6.1f} ms ({w.samples / ms[k] * 1e3:4.0f} samples/s, "
+              f"{ms['reference'] / ms[k]:.2f}x)")
+    print(f"  the kernel against the torch ops: {ms['torch'] / ms['kernel']:.2f}x")
     w.nets["small"].train()
     rel = []
     for batch in w.batches:
@@ -157,19 +176,19 @@ def in_the_network(demos: dict, rounds: int) -> None:
         rel.append(abs(losses[1] / losses[0] - 1))
     print(f"the loss of each of the {len(rel)} batches, kernel against torch ops: relative "
           f"difference at most {max(rel):.1e}")
-    acts = {i: [] for i in _IMPLS}
-    for i in _IMPLS:
-        _use(i)
-        w.policy.act(w.obs)
-    for _ in range(10 * rounds):
-        for i in _IMPLS:
-            _use(i)
-            tic = time.perf_counter()
+    acts = {i: [] for i in _NETWORK}
+    for i in _NETWORK:
+        with _network(i):
             w.policy.act(w.obs)
-            acts[i].append((time.perf_counter() - tic) / len(w.obs))
-    t, k = _median_ms([acts[i] for i in _IMPLS])
-    print(f"policy ms per environment step, 16 environments, 10 copies: torch ops {t:.2f}, "
-          f"kernel {k:.2f}: {t / k:.2f}x")
+    for _ in range(10 * rounds):
+        for i in _NETWORK:
+            with _network(i):
+                tic = time.perf_counter()
+                w.policy.act(w.obs)
+                acts[i].append((time.perf_counter() - tic) / len(w.obs))
+    a = dict(zip(_NETWORK, _median_ms([acts[i] for i in _NETWORK]), strict=True))
+    print("policy ms per environment step, 16 environments, 10 copies: "
+          + ", ".join(f"{k} {a[k]:.2f} ({a['reference'] / a[k]:.2f}x)" for k in _NETWORK))
 
 
 def main(argv=None) -> None:

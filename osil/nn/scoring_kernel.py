@@ -105,6 +105,23 @@ inline void advance(const Walk& w, std::vector<int64_t>& idx, std::vector<int64_
 
 // D and H as template arguments for the network's sizes (loops unrolled, kept in registers);
 // 0 = read them at run time
+
+// one row's H logits v_h . tanh(a + c), written to out[h * os]
+template <int64_t D_, int64_t H_>
+inline void row_logits(const float* a, const float* c, const float* vp, float* out, int64_t os,
+                       int64_t D, int64_t H) {
+  float t[D_ ? D_ : MAX_D];
+#pragma omp simd
+  for (int64_t d = 0; d < D; ++d) t[d] = rtanh(a[d] + c[d]);
+  for (int64_t h = 0; h < H; ++h) {
+    const float* vh = vp + h * D;
+    float s = 0.f;
+#pragma omp simd reduction(+ : s)
+    for (int64_t d = 0; d < D; ++d) s += vh[d] * t[d];
+    out[h * os] = s;
+  }
+}
+
 template <int64_t D_, int64_t H_>
 void forward_rows(const Walk& w, const float* qp, const float* cp, const float* vp, float* op,
                   int64_t D_rt, int64_t H_rt) {
@@ -113,17 +130,8 @@ void forward_rows(const Walk& w, const float* qp, const float* cp, const float* 
   int64_t row = 0;
   for (int64_t o = 0; o < w.outer; ++o) {
     for (int64_t j = 0; j < w.n; ++j, ++row) {
-      const float *a = qp + off[0] + j * w.inner[0], *c = cp + off[1] + j * w.inner[1];
-      float t[D_ ? D_ : MAX_D];
-#pragma omp simd
-      for (int64_t d = 0; d < D; ++d) t[d] = rtanh(a[d] + c[d]);
-      for (int64_t h = 0; h < H; ++h) {
-        const float* vh = vp + h * D;
-        float s = 0.f;
-#pragma omp simd reduction(+ : s)
-        for (int64_t d = 0; d < D; ++d) s += vh[d] * t[d];
-        op[row * H + h] = s;
-      }
+      row_logits<D_, H_>(qp + off[0] + j * w.inner[0], cp + off[1] + j * w.inner[1], vp,
+                         op + row * H, 1, D, H);
     }
     advance(w, idx, off);
   }
@@ -202,19 +210,10 @@ void softmax_rows(const Walk& w, const float* qp, const float* cp, const float* 
   for (int64_t o = 0; o < w.outer; ++o) {
     bool any = false;
     for (int64_t j = 0; j < n; ++j) {
-      const float *a = qp + off[0] + j * w.inner[0], *c = cp + off[1] + j * w.inner[1];
       real[j] = mp[off[2] + j * w.inner[2]];
       any = any || real[j];
-      float t[D_ ? D_ : MAX_D];
-#pragma omp simd
-      for (int64_t d = 0; d < D; ++d) t[d] = rtanh(a[d] + c[d]);
-      for (int64_t h = 0; h < H; ++h) {
-        const float* vh = vp + h * D;
-        float s = 0.f;
-#pragma omp simd reduction(+ : s)
-        for (int64_t d = 0; d < D; ++d) s += vh[d] * t[d];
-        l[h * MAX_N + j] = s;
-      }
+      row_logits<D_, H_>(qp + off[0] + j * w.inner[0], cp + off[1] + j * w.inner[1], vp, l + j,
+                         MAX_N, D, H);
     }
     for (int64_t h = 0; h < H; ++h) {
       float* out = op + (o * H + h) * n;
