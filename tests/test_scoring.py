@@ -7,6 +7,7 @@ softmax over short axes against torch's."""
 from __future__ import annotations
 
 import os
+import shutil
 
 import pytest
 import torch
@@ -33,11 +34,20 @@ def _fused_everywhere(monkeypatch):
     monkeypatch.setattr(scoring, "_FUSED_MIN_ELEMENTS", 0)  # test inputs are small
 
 
+def _need_compiler() -> None:
+    """Skip where no C++ compiler exists (the kernel cannot be built); where one does, the
+    kernel must build."""
+    compiler = os.environ.get("CXX", "c++")
+    if shutil.which(compiler) is None:
+        pytest.skip(f"no C++ compiler ({compiler!r}) to build the scoring kernel")
+
+
 def _use(monkeypatch, impl: str) -> None:
-    """Run the scoring's ``impl`` in this test (the kernel must build here: a C++ compiler)."""
-    monkeypatch.setitem(scoring._CHOSEN, "impl", impl)
+    """Run the scoring's ``impl`` in this test."""
     if impl == "kernel":
+        _need_compiler()
         scoring_kernel.load()
+    monkeypatch.setitem(scoring._CHOSEN, "impl", impl)
 
 
 @pytest.fixture(params=scoring.IMPLEMENTATIONS)
@@ -236,6 +246,7 @@ def test_the_implementation_follows_osil_scoring_and_falls_back_with_a_warning(m
     with pytest.raises(ValueError, match="OSIL_SCORING='cuda'"):
         scoring.implementation()
     monkeypatch.delenv("OSIL_SCORING")
+    _need_compiler()
     assert scoring.implementation() == "kernel"
     assert os.environ["OSIL_SCORING"] == "kernel"
 
