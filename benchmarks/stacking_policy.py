@@ -3,9 +3,10 @@
     python benchmarks/stacking_policy.py [--rounds 3] [--eval-episodes 32] [--levers]
 
 Prints, measured in this run, before / after: the network's reference implementation
-(``osil.stacking.learning.network.reference_implementation``) against the default one (fused
-scoring, grouped observations, the first read once per episode); one spawned process per
-variant, interleaved rounds, medians:
+(``osil.stacking.learning.network.reference_implementation``) against the default one (the
+C++ scoring kernel, grouped observations, the first read once per episode) and the default with
+its scoring in torch ops (``OSIL_SCORING=torch``); one spawned process per variant, each
+measurement taken of every variant in turn, rounds, medians:
 
 * training samples/s on real demonstrations of mixed lengths (scripted, ``--mixed-demos`` per
   layout, two training layouts of every stage count 1-7) through the real sampler, collation,
@@ -213,8 +214,8 @@ def evaluation_rate(demos, episodes: int, workers: int, head: str = "discrete") 
 # ----------------------------------------------------------------------------------------------
 # Each variant runs in a process of its own (spawned, so that neither inherits the other's
 # allocator state or warmed caches), all on the same demonstrations and batches; the main
-# process asks them for one round at a time in turn, so that the machine's load moves every
-# variant alike, and prints medians over rounds.
+# process asks them for one measurement at a time in turn, so that the machine's load moves
+# every variant alike, and prints medians over rounds.
 # name -> network implementation: the reference; the default with the attention's scoring in
 # whole-tensor torch ops (OSIL_SCORING=torch, what runs where the C++ kernel cannot be built);
 # the default
@@ -222,6 +223,8 @@ VARIANTS = {"before": "reference", "torch scoring": "fused-torch", "after": "fus
 # An untrained policy runs every episode to its time limit; the policy's share of an episode
 # grows with the block count (the neighbourhood attention is quadratic in it).
 EVAL_LAYOUT = "ab c"  # 3 blocks, 2 stages
+MEASUREMENTS = ("train", "train_2_threads", "paper", "paper_2_threads", "act_ms", "eval",
+                "eval_large")
 EVAL_LAYOUT_LARGE = "abcde fghij"  # 10 blocks, 8 stages
 
 
@@ -384,12 +387,15 @@ def _variant_worker(conn, impl: str, payload: dict) -> None:
     with reference_implementation() if impl == "reference" else contextlib.nullcontext():
         work = _Workload(**payload)
         conn.send(work.flops())
-        while conn.recv() is not None:
-            conn.send({"train": work.train("small"), "train_2_threads": work.train("small", 2),
-                       "paper": work.train("paper"), "paper_2_threads": work.train("paper", 2),
-                       "act_ms": work.act(),
-                       "eval": work.evaluate(EVAL_LAYOUT, work.eval_episodes),
-                       "eval_large": work.evaluate(EVAL_LAYOUT_LARGE, 16)})
+        measure = {"train": lambda: work.train("small"),
+                   "train_2_threads": lambda: work.train("small", 2),
+                   "paper": lambda: work.train("paper"),
+                   "paper_2_threads": lambda: work.train("paper", 2),
+                   "act_ms": work.act,
+                   "eval": lambda: work.evaluate(EVAL_LAYOUT, work.eval_episodes),
+                   "eval_large": lambda: work.evaluate(EVAL_LAYOUT_LARGE, 16)}
+        while (key := conn.recv()) is not None:  # one measurement at a time
+            conn.send(measure[key]())
 
 
 def compare(demos: dict, rounds: int, eval_episodes: int) -> None:
@@ -408,11 +414,19 @@ def compare(demos: dict, rounds: int, eval_episodes: int) -> None:
         proc.start()
         workers[name] = (proc, ours)
         first[name] = ours.recv()  # one at a time: the FLOP counts run alone too
+    # one measurement of every variant back to back, then the next measurement, the variants'
+    # order turning from round to round: a swing of the machine (which can last minutes) then
+    # moves the variants of one measurement alike
     results = {name: [] for name in VARIANTS}
-    for _ in range(rounds):
-        for name, (_, conn) in workers.items():
-            conn.send("round")
-            results[name].append(conn.recv())
+    names = list(VARIANTS)
+    for r in range(rounds):
+        got = {name: {} for name in VARIANTS}
+        for key in MEASUREMENTS:
+            for name in names[r % len(names):] + names[:r % len(names)]:
+                workers[name][1].send(key)
+                got[name][key] = workers[name][1].recv()
+        for name in VARIANTS:
+            results[name].append(got[name])
     for proc, conn in workers.values():
         conn.send(None)
         proc.join()

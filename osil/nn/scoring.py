@@ -25,9 +25,10 @@ is within ~2e-7 of ``tanh(x)`` (torch's ``tanh`` within 3e-8), so logits and gra
 
 On CPU float32 tensors :func:`additive_logits` runs a C++ kernel instead
 (:mod:`osil.nn.scoring_kernel`: one pass over the rows, the broadcast shape never stored; a
-training step of the ``small`` network and its acting ~1.3x faster). :func:`implementation` says which of the
-two runs: ``"kernel"``, or ``"torch"`` (the whole-tensor ops above) where ``$OSIL_SCORING=torch``
-asks for them or the kernel cannot be built (no C++ compiler; a warning says why). The two
+training step of the ``small`` network and its acting ~1.3x faster). :func:`implementation`
+says which of the two runs: ``"kernel"``, or ``"torch"`` (the whole-tensor ops above) where
+``$OSIL_SCORING=torch`` asks for them or the kernel cannot be built (no C++ compiler; a warning
+says why). The two
 round differently (~1e-7), so a run's key holds the implementation it trained with.
 
 :func:`softmax_last` is the softmax that follows the scoring when it runs over a few elements (a
