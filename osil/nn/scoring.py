@@ -219,6 +219,16 @@ def _stride_1(x: Tensor) -> Tensor:
     return x if x.stride(-1) == 1 else x.clone(memory_format=torch.contiguous_format)
 
 
+def _kernel_backward(ctx, q: Tensor, c: Tensor, v: Tensor, dlogits: Tensor):
+    """The gradients of ``q``, ``c`` and ``v`` (those asked for) from ``dlogits (..., H)``."""
+    shape = ctx.shape
+    gq = torch.zeros_like(q, memory_format=torch.contiguous_format)
+    gc = torch.zeros_like(c, memory_format=torch.contiguous_format)
+    gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v, dlogits,
+                                        gq.expand(shape), gc.expand(shape))
+    return tuple(g if need else None for g, need in zip((gq, gc, gv), ctx.needs_input_grad[:3]))
+
+
 class _KernelLogits(torch.autograd.Function):
     """``tanh(q + c) @ v.T`` by the C++ kernel; ``q`` and ``c`` are read through their expanded
     views (no copies), the gradients accumulated into buffers of their own shapes."""
@@ -235,14 +245,7 @@ class _KernelLogits(torch.autograd.Function):
     @staticmethod
     def backward(ctx, grad: Tensor):
         q, c, v = ctx.saved_tensors
-        shape = ctx.shape
-        gq, gc = torch.zeros_like(q, memory_format=torch.contiguous_format), torch.zeros_like(
-            c, memory_format=torch.contiguous_format)
-        gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v, grad,
-                                            gq.expand(shape), gc.expand(shape))
-        return (gq if ctx.needs_input_grad[0] else None,
-                gc if ctx.needs_input_grad[1] else None,
-                gv if ctx.needs_input_grad[2] else None)
+        return _kernel_backward(ctx, q, c, v, grad)
 
 
 class _KernelAttentionWeights(torch.autograd.Function):
@@ -269,14 +272,7 @@ class _KernelAttentionWeights(torch.autograd.Function):
         dl = gw.sub_(w * gw.sum(-1, keepdim=True))  # d/d logits
         # a masked logit gets no gradient (w = 0 already, except in a row with none real)
         dl.masked_fill_(~mask.expand(shape[:-1]).unsqueeze(-2), 0.0)
-        gq, gc = torch.zeros_like(q, memory_format=torch.contiguous_format), torch.zeros_like(
-            c, memory_format=torch.contiguous_format)
-        gv = scoring_kernel.load().backward(q.expand(shape), c.expand(shape), v,
-                                            dl.transpose(-1, -2), gq.expand(shape),
-                                            gc.expand(shape))
-        return (gq if ctx.needs_input_grad[0] else None,
-                gc if ctx.needs_input_grad[1] else None,
-                gv if ctx.needs_input_grad[2] else None, None)
+        return (*_kernel_backward(ctx, q, c, v, dl.transpose(-1, -2)), None)
 
 
 # A masked element's logit in the composition: its exp underflows to exactly 0

@@ -372,6 +372,9 @@ def _build():
 def load():
     """The compiled kernel (built on the first call of the machine, then loaded from the cache),
     or raise :class:`KernelUnavailable` with the reason; the outcome is kept for the process."""
+    ext = _STATE.get("ext")
+    if ext is not None:  # every scoring call asks: no lock once loaded
+        return ext
     with _LOCK:
         if "ext" not in _STATE:
             try:
