@@ -224,8 +224,9 @@ def _loss_and_grads(net, demo, obs, index, target):
 def test_fused_network_equals_the_reference_implementation(head, separate, index, monkeypatch):
     """The fused hot path (osil.nn.scoring's scoring and short-axis softmax, two layers on one
     input as one product, observations grouped per demonstration, step 0's read once per row,
-    the one-sigmoid LSTM gates) computes the reference implementation's loss, gradients and
-    attention maps, for grouped observations (2 per demonstration), for 2 per demonstration in
+    the one-sigmoid LSTM gates, the demonstration network on the real steps only) computes the
+    reference implementation's loss, gradients and attention maps (the neighbourhood maps at
+    the real steps' real blocks: elsewhere neither is read), for grouped observations (2 per demonstration), for 2 per demonstration in
     another order, and for an arbitrary demo_index; with one query per head too (the paired
     products then split H*D and D outputs)."""
     from osil.nn import scoring
@@ -246,8 +247,93 @@ def test_fused_network_equals_the_reference_implementation(head, separate, index
     for name, g in ref_grads.items():  # float32 rounding, relative to each gradient's size
         assert float((grads[name] - g).norm()) <= 5e-5 * float(g.norm()) + 1e-9, name
     assert maps.keys() == ref_maps.keys()
+    shown = net.prepare_demo(demo, gen(4))  # the frames the passes embedded
+    real = shown.mask[:, :, None] & shown.block_mask[:, None, :]  # (B, T', N) real queries
     for name, m in ref_maps.items():
-        torch.testing.assert_close(maps[name], m, rtol=0, atol=1e-6, msg=name)
+        if name.startswith("neighbourhood/"):  # the fused one is zero at padded steps
+            torch.testing.assert_close(maps[name][real], m[real], rtol=0, atol=1e-6, msg=name)
+            assert bool((maps[name][~shown.mask] == 0).all()), name
+        else:
+            torch.testing.assert_close(maps[name], m, rtol=0, atol=1e-6, msg=name)
+
+
+@pytest.mark.parametrize("kernel,dilation,padding", [(2, 1, "causal"), (2, 3, "causal"),
+                                                     (2, 3, "same"), (3, 2, "same"),
+                                                     (1, 1, "causal")])
+def test_the_packed_convolution_is_the_padded_one_at_the_real_steps(kernel, dilation, padding):
+    """``WNConv1d.forward_packed`` on the real steps packed into one axis (taps reading their
+    steps through ``_pack_steps``) gives the padded convolution's values and gradients at the
+    real steps, also for a mask with holes (a hole reads zero, as padding does)."""
+    from osil.stacking.learning.network import _pack_steps
+
+    conv = WNConv1d(5, 4, kernel, dilation=dilation, padding=padding)
+    B, T, N = 3, 9, 2
+    x = torch.randn(B, T, N, 5, generator=gen(20), requires_grad=True)
+    mask = torch.arange(T)[None] < torch.tensor([9, 4, 6])[:, None]  # (B, T)
+    mask[0, 2] = mask[0, 5] = False  # holes
+    index, sources = _pack_steps(mask, set(conv.tap_offsets()))
+    assert index.tolist() == mask.reshape(-1).nonzero().squeeze(1).tolist()
+    xp = x.reshape(B * T, N, 5)[index].detach().requires_grad_(True)  # (P, N, 5)
+    got = conv.forward_packed(xp, [sources.get(o) for o in conv.tap_offsets()])  # (P, N, 4)
+    want = conv(x, mask=mask[:, :, None].expand(B, T, N), time_axis=1)  # (B, T, N, 4)
+    want = want.reshape(B * T, N, 4)[index]
+    torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+    up = torch.randn(got.shape, generator=gen(21))
+    g_got = torch.autograd.grad((got * up).sum(), (xp, conv.v, conv.g, conv.bias))
+    g_want = torch.autograd.grad((want * up).sum(), (x, conv.v, conv.g, conv.bias))
+    torch.testing.assert_close(g_got[0], g_want[0].reshape(B * T, N, 5)[index], rtol=1e-5,
+                               atol=1e-6)
+    for a, b in zip(g_got[1:], g_want[1:], strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+    conv.ddi_pending = True
+    with pytest.raises(RuntimeError, match="data-dependent init"):
+        conv.forward_packed(xp, [sources.get(o) for o in conv.tap_offsets()])
+
+
+@pytest.mark.parametrize("padding", ["causal", "same"])
+def test_the_demonstration_network_computes_on_the_real_steps_only(padding, monkeypatch):
+    """A batch with padded steps goes through the packed path (``_packs``), whose embedding,
+    weights and gradients are the padded computation's at every real step (padded blocks
+    included, which the context network reads), and zero at padded steps; a batch without
+    padded steps, the data-dependent init and a forward hook take the padded path."""
+    from osil.stacking.learning import network
+
+    net = make_net(conv_padding=padding, dropout_p=0.8).train()
+    demo = net.prepare_demo(make_demo([60, 23, 41], [4, 2, 3], seed=22), gen(23))
+    assert demo.mask.sum(1).tolist() == [12, 5, 9]  # every dilation (up to 8) reads a step
+    dn = net.demo_net
+    assert dn._packs(demo)
+
+    def run():
+        dn.zero_grad(set_to_none=True)
+        h, ws = dn(demo)  # (B, T, N, D), [(B, T, N, H, N)]
+        up = torch.randn(h.shape, generator=gen(24)) * demo.mask[:, :, None, None]  # as read
+        (h * up).sum().backward()
+        return h.detach(), ws, {n: p.grad.clone() for n, p in dn.named_parameters()}
+
+    h, ws, grads = run()
+    monkeypatch.setattr(network.DemonstrationNetwork, "_packs", lambda self, d: False)
+    h0, ws0, grads0 = run()
+    monkeypatch.undo()
+    real, pad = demo.mask, ~demo.mask  # (B, T)
+    torch.testing.assert_close(h[real], h0[real], rtol=1e-5, atol=1e-5)
+    assert bool((h[pad] == 0).all())
+    for w, w0 in zip(ws, ws0, strict=True):
+        torch.testing.assert_close(w[real], w0[real], rtol=0, atol=1e-6)
+        assert bool((w[pad] == 0).all())
+    for n, g0 in grads0.items():
+        assert float((grads[n] - g0).norm()) <= 1e-5 * float(g0.norm()) + 1e-9, n
+    full = DemoBatch(demo.blocks[:1, :3], demo.robot[:1, :3], demo.mask[:1, :3],
+                     demo.block_mask[:1])
+    assert bool(full.mask.all()) and not dn._packs(full)
+    handle = dn.proj.register_forward_hook(lambda *a: None)
+    assert not dn._packs(demo)
+    handle.remove()
+    dn.proj.ddi_pending = True
+    assert not dn._packs(demo)
+    dn.proj.ddi_pending = False
+    with network.reference_implementation():
+        assert not dn._packs(demo)
 
 
 def test_two_layers_on_one_input_are_their_own_calls_and_keep_their_hooks():

@@ -22,6 +22,7 @@ init, ``g = ||v||``).
 from __future__ import annotations
 
 import warnings
+from collections.abc import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -175,6 +176,37 @@ class WNConv1d(_WeightNorm):
             self._init_from(t.reshape(-1, self.out_channels),
                             None if mask is None else mask.reshape(-1))
         y = self._taps(x, self.weight, axis)  # (..., C_out)
+        return y if self.bias is None else y + self.bias
+
+    def tap_offsets(self) -> list[int]:
+        """The time offset each tap reads: tap ``k`` of output step ``t`` reads input step
+        ``t + tap_offsets()[k]``."""
+        return [k * self.dilation - self._pad[0] for k in range(self.kernel_size)]
+
+    def forward_packed(
+        self, x: torch.Tensor, sources: Sequence[torch.Tensor | None]
+    ) -> torch.Tensor:
+        """The convolution on sequences whose real steps are packed along axis 0, one row per
+        step: ``x (P, ..., C_in)`` -> ``(P, ..., C_out)``, the same values as the padded
+        convolution at the real steps (a step past a sequence's ends, or a padded one, reads
+        zero).
+
+        ``sources[k]`` (one per tap, :meth:`tap_offsets` order): ``(P,)`` long, the row tap
+        ``k`` of each output row reads, ``P`` where it reads zero; ``None`` where every row
+        reads itself (offset 0). Not in init mode (its statistics need the padded layout).
+        """
+        if self.ddi_pending:
+            raise RuntimeError("forward_packed does not do the data-dependent init; call "
+                               "forward on the padded sequences for it")
+        K, C_out = self.kernel_size, self.out_channels
+        w = self.weight.permute(2, 0, 1).reshape(K * C_out, self.in_channels)  # (K*C_out, C_in)
+        z = F.linear(x, w).unflatten(-1, (K, C_out))  # (P, ..., K, C_out)
+        y = None
+        for k, src in enumerate(sources):
+            zk = z.select(-2, k)  # (P, ..., C_out)
+            if src is not None:  # row P of the padded copy is the zero a far read gets
+                zk = torch.cat([zk, zk.new_zeros(1, *zk.shape[1:])]).index_select(0, src)
+            y = zk if y is None else y + zk
         return y if self.bias is None else y + self.bias
 
     def _taps(self, x: torch.Tensor, weight: torch.Tensor, axis: int) -> torch.Tensor:

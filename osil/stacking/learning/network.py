@@ -69,7 +69,8 @@ _NEG = -1e9  # logit of a bin a dimension does not have
 # osil.nn.scoring.additive_logits (a C++ kernel on the CPU), the short-axis softmax of
 # osil.nn.scoring.softmax_last, two layers on one input as one product (_two_linears),
 # observations grouped per demonstration row, step 0's temporal read once per row
-# (ContextNetwork); "reference": the plain torch composition these replace (torch.tanh and
+# (ContextNetwork), the demonstration network on the real time steps only
+# (DemonstrationNetwork._forward_packed); "reference": the plain torch composition these replace (torch.tanh and
 # torch.softmax under autograd, one product per layer, the embedding copied per observation),
 # the same function up to float32 rounding. Only tests and benchmarks/stacking_policy.py switch
 # to the reference (:func:`reference_implementation`).
@@ -540,6 +541,30 @@ def _two_linears(a: WNLinear, b: WNLinear, x: Tensor, mask: Tensor) -> tuple[Ten
     return y.split([a.out_features, b.out_features], -1)
 
 
+def _pack_steps(mask: Tensor, offsets: set[int]) -> tuple[Tensor, dict[int, Tensor]]:
+    """The real steps of ``mask (B, T)`` packed row-major into one axis of ``P`` rows, and for
+    each time offset ``o`` the row each packed step's ``t + o`` is (``P`` where that step is
+    padded or past the row's ends: the zero a convolution reads there).
+
+    -> index ``(P,)`` long, ``b * T + t`` of each packed step; sources ``{o: (P,) long}`` for
+    every nonzero ``o`` in ``offsets`` (offset 0 reads the step itself)."""
+    B, T = mask.shape
+    index = mask.reshape(-1).nonzero().squeeze(1)  # (P,)
+    P = index.shape[0]
+    row = torch.full((B * T,), P, dtype=torch.long, device=mask.device)  # (B*T,)
+    row[index] = torch.arange(P, device=mask.device)
+    row = row.view(B, T)  # (B, T) packed row of each step, P if padded
+    sources = {}
+    for o in offsets - {0}:
+        shifted = torch.full_like(row, P)  # (B, T) the packed row of step t + o
+        if o > 0 and o < T:
+            shifted[:, : T - o] = row[:, o:]
+        elif o < 0 and -o < T:
+            shifted[:, -o:] = row[:, : T + o]
+        sources[o] = shifted.view(-1).index_select(0, index)  # (P,)
+    return index, sources
+
+
 class TemporalConv(nn.Module):
     """:class:`WNConv1d` over the time axis of each block: ``(B, T, N, C) -> (B, T, N, C_out)``;
     ``forward(x, mask (B, T, N))``: masked steps read as zero padding."""
@@ -589,6 +614,34 @@ class NeighbourhoodAttention(nn.Module):
             )  # (B, T, N, H, 3+D), (B, T, N, H, N)
         x = torch.cat([h, result.flatten(-2), xyz, robot], dim=-1)  # (B, T, N, D+H(3+D)+3+2)
         return self.out(x, valid), w
+
+    def forward_packed(
+        self, h: Tensor, xyz: Tensor, robot: Tensor, block_mask: Tensor,
+        sources: Sequence[Tensor | None],
+    ) -> tuple[Tensor, Tensor]:
+        """:meth:`forward` on the real time steps packed along axis 0 (one row per step, ``out``
+        a :class:`TemporalConv` whose taps read ``sources``: :meth:`WNConv1d.forward_packed`):
+        h (P, N, D), xyz (P, N, 3), robot (P, N, 2), block_mask (P, N) -> output
+        (P, N, D_out), weights (P, N, H, N)."""
+        q, c = _two_linears(self.query, self.context, h, None)  # (P, N, D or H*D), (P, N, D)
+        mem = torch.cat([xyz, h], dim=-1)  # (P, N, 3+D)
+        if q.shape[-1] == self.dim:
+            result, w = _shared_query_attention(
+                self.attn, q, c.unsqueeze(1), mem.unsqueeze(1), block_mask[:, None, :]
+            )  # (P, N, H, 3+D), (P, N, H, N)
+        else:
+            result, w = self.attn(
+                _heads(q, self.heads, self.dim), c.unsqueeze(1), mem.unsqueeze(1),
+                block_mask[:, None, :],
+            )  # (P, N, H, 3+D), (P, N, H, N)
+        x = torch.cat([h, result.flatten(-2), xyz, robot], dim=-1)  # (P, N, D+H(3+D)+3+2)
+        conv = self.out.conv
+        y = conv.forward_packed(x, sources)  # (P, N, D_out)
+        # padded blocks get what forward gives them, the convolution of zeros (the bias), so
+        # that their embedding, which the context network reads at its padded blocks, stays
+        # the same; cheaper than zeroing the wider input
+        fill = conv.bias if conv.bias is not None else y.new_zeros(())
+        return torch.where(block_mask.unsqueeze(-1), y, fill), w  # (P, N, D_out)
 
 
 class WNLSTMCell(nn.Module):
@@ -647,6 +700,8 @@ class DemonstrationNetwork(nn.Module):
 
     def forward(self, demo: DemoBatch) -> tuple[Tensor, list[Tensor]]:
         """-> embedding (B, T, N, D), neighbourhood weights per block [(B, T, N, H, N)]."""
+        if self._packs(demo):
+            return self._forward_packed(demo)
         xyz = demo.blocks  # (B, T, N, 3)
         B, T, N, _ = xyz.shape
         robot = demo.robot[:, :, None, :].expand(B, T, N, demo.robot.shape[-1])  # (B, T, N, 2)
@@ -659,6 +714,44 @@ class DemonstrationNetwork(nn.Module):
             h = h + F.relu(out)  # (B, T, N, D)
             weights.append(w)
         return h, weights
+
+    def _packs(self, demo: DemoBatch) -> bool:
+        """Whether :meth:`forward` computes on the real time steps only
+        (:meth:`_forward_packed`): under the fused implementation, for a batch with padded
+        steps, outside data-dependent init and without forward hooks (both see the padded
+        layout)."""
+        if not _IMPL["fused"] or bool(demo.mask.all()):
+            return False
+        return not any(getattr(m, "ddi_pending", False) or m._forward_hooks
+                       or m._forward_pre_hooks for m in self.modules())
+
+    def _forward_packed(self, demo: DemoBatch) -> tuple[Tensor, list[Tensor]]:
+        """:meth:`forward` on the real time steps packed into one axis: every layer but the
+        temporal convolution works on one step at a time, and the convolution's taps read
+        their steps by index (:func:`_pack_steps`), so the padded steps (up to half of a
+        mixed-length training batch after temporal dropout) cost nothing. The real steps'
+        embedding and weights are the padded computation's up to float rounding; at padded
+        steps both are zero, where the padded computation leaves values that every later read
+        masks."""
+        B, T, N, _ = demo.blocks.shape
+        convs = [block.out.conv for block in self.blocks]
+        index, sources = _pack_steps(demo.mask, {o for c in convs for o in c.tap_offsets()})
+        P = index.shape[0]
+        xyz = demo.blocks.reshape(B * T, N, 3).index_select(0, index)  # (P, N, 3)
+        robot = demo.robot.reshape(B * T, -1).index_select(0, index)  # (P, 2)
+        robot = robot[:, None, :].expand(P, N, robot.shape[-1])  # (P, N, 2)
+        block_mask = demo.block_mask.index_select(0, index // T)  # (P, N)
+        h = self.proj(xyz)  # (P, N, D)
+        weights = []
+        for block, conv in zip(self.blocks, convs, strict=True):
+            taps = [sources.get(o) for o in conv.tap_offsets()]
+            out, w = block.forward_packed(F.relu(h), xyz, robot, block_mask, taps)
+            h = h + F.relu(out)  # (P, N, D)
+            w = w.detach()  # (P, N, H, N)
+            weights.append(w.new_zeros(B * T, *w.shape[1:]).index_copy_(0, index, w)
+                           .view(B, T, *w.shape[1:]))  # (B, T, N, H, N)
+        h = h.new_zeros(B * T, N, h.shape[-1]).index_copy(0, index, h)  # (B*T, N, D)
+        return h.view(B, T, N, -1), weights
 
 
 # ----------------------------------------------------------------------------------------------
