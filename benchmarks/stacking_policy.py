@@ -4,7 +4,8 @@
 
 Prints, measured in this run, before / after: the network's reference implementation
 (``osil.stacking.learning.network.reference_implementation``) against the default one (the
-C++ scoring kernel, grouped observations, the first read once per episode) and the default with
+C++ scoring kernel, the demonstration network on the real steps only, grouped observations, the
+first read once per episode) and the default with
 its scoring in torch ops (``OSIL_SCORING=torch``); one spawned process per variant, each
 measurement taken of every variant in turn, rounds, medians:
 
@@ -12,9 +13,10 @@ measurement taken of every variant in turn, rounds, medians:
   layout, two training layouts of every stage count 1-7) through the real sampler, collation,
   temporal dropout, loss and Adamax step, ``small``'s network and batch, 1 and 2 threads; the
   paper's network (D=64) on the same batches, 1 and 2 threads;
-* the FLOP of a ``small`` step (``torch.utils.flop_counter``) and its GFLOP/s next to the rate
-  of its own matrix products replayed alone (every mm/addmm/bmm of a step, forward and
-  backward, recorded by a dispatch mode) and of a 1024^3 product;
+* the FLOP of a ``small`` step (``torch.utils.flop_counter``): the reference's (the step's
+  work, padded steps included) and each variant's own, each at the variant's step time, next
+  to the rate of its own matrix products replayed alone (every mm/addmm/bmm of a step, forward
+  and backward, recorded by a dispatch mode) and of a 1024^3 product;
 * policy ms per environment step, 16 environments in one forward, the 10-copy ensemble;
 * evaluation episodes/s end to end, 16 environments in lockstep, the 10-copy ensemble (untrained
   ``small`` network, episodes run to their limit), on a 3-block and on a 10-block layout.
@@ -452,18 +454,22 @@ def compare(demos: dict, rounds: int, eval_episodes: int) -> None:
             ratio = v / base[key] if kind == "x" else base[key] / v
             cells.append(f"{v:9.2f} ({ratio:4.2f}x)")
         print(f"  {label:58s}" + "".join(f"{c:>24s}" for c in cells))
-    # the step's work as the reference counts it: the kernel's products run inside C++, where
-    # the FLOP counter does not see them, and the default's count would shrink by them
+    # Two rates per variant. The step's work as the reference counts it: the same batch's
+    # network, padded steps and all. And the FLOP the variant itself runs: the default skips
+    # the padded steps of the demonstration network, and the kernel's products run inside C++,
+    # where the FLOP counter does not see them (so its own count is a lower bound).
     gflop = first["before"]["gflop"]
-    print(f"  (FLOP counted on the reference: {gflop:.2f} GFLOP; each variant's own count: "
-          + ", ".join(f"{n} {first[n]['gflop']:.2f}" for n in VARIANTS) + ")")
+    print(f"  (FLOP of one step counted on the reference: {gflop:.2f} GFLOP; each variant's "
+          "own count: " + ", ".join(f"{n} {first[n]['gflop']:.2f}" for n in VARIANTS) + ")")
     for name in VARIANTS:
         f, m = first[name], med[name]
         step_s = f["samples"] / m["train"]
-        rate = gflop / step_s
-        print(f"  {name}: a small training step is {gflop:.2f} GFLOP at {rate:.1f} GFLOP/s, "
-              f"{100 * rate / f['mm_rate']:.0f}% of its matrix products' own rate "
-              f"({f['mm_rate']:.1f} GFLOP/s replayed alone; 1024^3: {f['square_rate']:.1f})")
+        rate, own = gflop / step_s, f["gflop"] / step_s
+        print(f"  {name}: a small training step does the reference's {gflop:.2f} GFLOP at "
+              f"{rate:.1f} GFLOP/s, {100 * rate / f['mm_rate']:.0f}% of its matrix products' "
+              f"own rate ({f['mm_rate']:.1f} GFLOP/s replayed alone; 1024^3: "
+              f"{f['square_rate']:.1f}); its own {f['gflop']:.2f} GFLOP at {own:.1f} GFLOP/s, "
+              f"{100 * own / f['mm_rate']:.0f}%")
     a = med["after"]
     print(f"  2 threads against 1 (after): {a['train_2_threads'] / a['train']:.2f}x at small, "
           f"{a['paper_2_threads'] / a['paper']:.2f}x for the paper network")
