@@ -226,9 +226,9 @@ def test_fused_network_equals_the_reference_implementation(head, separate, index
     input as one product, observations grouped per demonstration, step 0's read once per row,
     the one-sigmoid LSTM gates, the demonstration network on the real steps only) computes the
     reference implementation's loss, gradients and attention maps (the neighbourhood maps at
-    the real steps' real blocks: elsewhere neither is read), for grouped observations (2 per demonstration), for 2 per demonstration in
-    another order, and for an arbitrary demo_index; with one query per head too (the paired
-    products then split H*D and D outputs)."""
+    the real steps' real blocks: elsewhere neither is read), for grouped observations (2 per
+    demonstration), for 2 per demonstration in another order, and for an arbitrary demo_index;
+    with one query per head too (the paired products then split H*D and D outputs)."""
     from osil.nn import scoring
     from osil.stacking.learning.network import reference_implementation
 

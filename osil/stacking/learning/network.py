@@ -70,9 +70,10 @@ _NEG = -1e9  # logit of a bin a dimension does not have
 # osil.nn.scoring.softmax_last, two layers on one input as one product (_two_linears),
 # observations grouped per demonstration row, step 0's temporal read once per row
 # (ContextNetwork), the demonstration network on the real time steps only
-# (DemonstrationNetwork._forward_packed); "reference": the plain torch composition these replace (torch.tanh and
-# torch.softmax under autograd, one product per layer, the embedding copied per observation),
-# the same function up to float32 rounding. Only tests and benchmarks/stacking_policy.py switch
+# (DemonstrationNetwork._forward_packed); "reference": the plain torch composition these
+# replace (torch.tanh and torch.softmax under autograd, one product per layer, the embedding
+# copied per observation, every padded step computed), the same function up to float32
+# rounding at every step a later layer reads. Only tests and benchmarks/stacking_policy.py switch
 # to the reference (:func:`reference_implementation`).
 _IMPL = {"fused": True}
 
