@@ -28,8 +28,8 @@ On CPU float32 tensors :func:`additive_logits` runs a C++ kernel instead
 training step of the ``small`` network and its acting ~1.3x faster). :func:`implementation`
 says which of the two runs: ``"kernel"``, or ``"torch"`` (the whole-tensor ops above) where
 ``$OSIL_SCORING=torch`` asks for them or the kernel cannot be built (no C++ compiler; a warning
-says why). The two
-round differently (~1e-7), so a run's key holds the implementation it trained with.
+says why). The two round differently (~1e-7), so a run's key holds the implementation it
+trained with.
 
 :func:`softmax_last` is the softmax that follows the scoring when it runs over a few elements (a
 layout's blocks, a dimension's bins), where torch's CPU kernel is slow.

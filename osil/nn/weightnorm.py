@@ -198,9 +198,7 @@ class WNConv1d(_WeightNorm):
         if self.ddi_pending:
             raise RuntimeError("forward_packed does not do the data-dependent init; call "
                                "forward on the padded sequences for it")
-        K, C_out = self.kernel_size, self.out_channels
-        w = self.weight.permute(2, 0, 1).reshape(K * C_out, self.in_channels)  # (K*C_out, C_in)
-        z = F.linear(x, w).unflatten(-1, (K, C_out))  # (P, ..., K, C_out)
+        z = self._tap_products(x, self.weight)  # (P, ..., K, C_out)
         y = None
         for k, src in enumerate(sources):
             zk = z.select(-2, k)  # (P, ..., C_out)
@@ -209,14 +207,18 @@ class WNConv1d(_WeightNorm):
             y = zk if y is None else y + zk
         return y if self.bias is None else y + self.bias
 
-    def _taps(self, x: torch.Tensor, weight: torch.Tensor, axis: int) -> torch.Tensor:
-        L, K, C_out = x.shape[axis], self.kernel_size, self.out_channels
+    def _tap_products(self, x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+        """Every tap's product with ``x (..., C_in)`` in one: ``(..., K, C_out)``."""
+        K, C_out = self.kernel_size, self.out_channels
         w = weight.permute(2, 0, 1).reshape(K * C_out, self.in_channels)  # (K*C_out, C_in)
-        z = F.linear(x, w).unflatten(-1, (K, C_out))  # (..., K, C_out)
+        return F.linear(x, w).unflatten(-1, (K, C_out))  # (..., K, C_out)
+
+    def _taps(self, x: torch.Tensor, weight: torch.Tensor, axis: int) -> torch.Tensor:
+        L, C_out = x.shape[axis], self.out_channels
+        z = self._tap_products(x, weight)  # (..., K, C_out)
         trailing = [0, 0] * (x.dim() - 1 - axis)  # F.pad spec for the axes after time
         y = None
-        for k in range(K):
-            off = k * self.dilation - self._pad[0]  # tap k reads input step t + off
+        for k, off in enumerate(self.tap_offsets()):  # tap k reads input step t + off
             if abs(off) >= L:
                 continue
             zk = z.select(-2, k)  # (..., C_out)

@@ -73,8 +73,8 @@ _NEG = -1e9  # logit of a bin a dimension does not have
 # (DemonstrationNetwork._forward_packed); "reference": the plain torch composition these
 # replace (torch.tanh and torch.softmax under autograd, one product per layer, the embedding
 # copied per observation, every padded step computed), the same function up to float32
-# rounding at every step a later layer reads. Only tests and benchmarks/stacking_policy.py switch
-# to the reference (:func:`reference_implementation`).
+# rounding at every step a later layer reads. Only tests and benchmarks/stacking_policy.py
+# switch to the reference (:func:`reference_implementation`).
 _IMPL = {"fused": True}
 
 
@@ -601,20 +601,8 @@ class NeighbourhoodAttention(nn.Module):
         """h (B, T, N, D), xyz (B, T, N, 3), robot (B, T, N, 2), time_mask (B, T),
         block_mask (B, N) -> output (B, T, N, D_out), weights (B, T, N, H, N)."""
         valid = time_mask[:, :, None] & block_mask[:, None, :]  # (B, T, N)
-        # (B, T, N, D) shared by the heads, or (B, T, N, H*D); (B, T, N, D)
-        q, c = _two_linears(self.query, self.context, h, valid)
-        mem = torch.cat([xyz, h], dim=-1)  # (B, T, N, 3+D)
-        if q.shape[-1] == self.dim:
-            result, w = _shared_query_attention(
-                self.attn, q, c.unsqueeze(2), mem.unsqueeze(2), block_mask[:, None, None, :]
-            )  # (B, T, N, H, 3+D), (B, T, N, H, N)
-        else:
-            result, w = self.attn(
-                _heads(q, self.heads, self.dim), c.unsqueeze(2), mem.unsqueeze(2),
-                block_mask[:, None, None, :],
-            )  # (B, T, N, H, 3+D), (B, T, N, H, N)
-        x = torch.cat([h, result.flatten(-2), xyz, robot], dim=-1)  # (B, T, N, D+H(3+D)+3+2)
-        return self.out(x, valid), w
+        x, w = self._conv_input(h, xyz, robot, block_mask[:, None, None, :], valid)
+        return self.out(x, valid), w  # (B, T, N, D_out), (B, T, N, H, N)
 
     def forward_packed(
         self, h: Tensor, xyz: Tensor, robot: Tensor, block_mask: Tensor,
@@ -624,18 +612,7 @@ class NeighbourhoodAttention(nn.Module):
         a :class:`TemporalConv` whose taps read ``sources``: :meth:`WNConv1d.forward_packed`):
         h (P, N, D), xyz (P, N, 3), robot (P, N, 2), block_mask (P, N) -> output
         (P, N, D_out), weights (P, N, H, N)."""
-        q, c = _two_linears(self.query, self.context, h, None)  # (P, N, D or H*D), (P, N, D)
-        mem = torch.cat([xyz, h], dim=-1)  # (P, N, 3+D)
-        if q.shape[-1] == self.dim:
-            result, w = _shared_query_attention(
-                self.attn, q, c.unsqueeze(1), mem.unsqueeze(1), block_mask[:, None, :]
-            )  # (P, N, H, 3+D), (P, N, H, N)
-        else:
-            result, w = self.attn(
-                _heads(q, self.heads, self.dim), c.unsqueeze(1), mem.unsqueeze(1),
-                block_mask[:, None, :],
-            )  # (P, N, H, 3+D), (P, N, H, N)
-        x = torch.cat([h, result.flatten(-2), xyz, robot], dim=-1)  # (P, N, D+H(3+D)+3+2)
+        x, w = self._conv_input(h, xyz, robot, block_mask[:, None, :], None)
         conv = self.out.conv
         y = conv.forward_packed(x, sources)  # (P, N, D_out)
         # padded blocks get what forward gives them, the convolution of zeros (the bias), so
@@ -643,6 +620,27 @@ class NeighbourhoodAttention(nn.Module):
         # the same; cheaper than zeroing the wider input
         fill = conv.bias if conv.bias is not None else y.new_zeros(())
         return torch.where(block_mask.unsqueeze(-1), y, fill), w  # (P, N, D_out)
+
+    def _conv_input(
+        self, h: Tensor, xyz: Tensor, robot: Tensor, key_mask: Tensor, valid: Tensor | None
+    ) -> tuple[Tensor, Tensor]:
+        """``concat(h_i, result_i, xyz_i, s_robot)`` and the attention weights, for any leading
+        axes ``...`` (padded ``B, T`` or packed ``P``): h (..., N, D), xyz (..., N, 3), robot
+        (..., N, 2), key_mask (..., 1, N) the real blocks each query reads, valid (..., N) the
+        rows data-dependent init counts (None: all) -> (..., N, D+H(3+D)+3+2), (..., N, H, N).
+        """
+        # (..., N, D) shared by the heads, or (..., N, H*D); (..., N, D)
+        q, c = _two_linears(self.query, self.context, h, valid)
+        mem = torch.cat([xyz, h], dim=-1)  # (..., N, 3+D)
+        if q.shape[-1] == self.dim:
+            result, w = _shared_query_attention(
+                self.attn, q, c.unsqueeze(-3), mem.unsqueeze(-3), key_mask
+            )  # (..., N, H, 3+D), (..., N, H, N)
+        else:
+            result, w = self.attn(
+                _heads(q, self.heads, self.dim), c.unsqueeze(-3), mem.unsqueeze(-3), key_mask
+            )  # (..., N, H, 3+D), (..., N, H, N)
+        return torch.cat([h, result.flatten(-2), xyz, robot], dim=-1), w
 
 
 class WNLSTMCell(nn.Module):
